@@ -1,0 +1,135 @@
+"""Device Protocols: what the procedures may ask of the hardware.
+
+The procedures drive a :class:`Rig` through these Protocols only, so the same
+code runs the simulated twin and the real machine. A device that satisfies a
+Protocol is checked with ``isinstance(dev, Machine)`` (runtime-checkable).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ["Machine", "Indicator", "Clock", "Rig", "DeviceError", "IndicatorError", "WallClock",
+           "CompensatedMachine"]
+
+
+class DeviceError(RuntimeError):
+    """A device failed or refused; the message says which device and what to do."""
+
+
+class IndicatorError(DeviceError):
+    """The indicator gave no usable reading (no data, out of range)."""
+
+
+@runtime_checkable
+class Machine(Protocol):
+    """A motion controller driven with task-space commands r^d [mm]."""
+
+    def home(self) -> None:
+        """Run the homing cycle."""
+
+    def move_to(self, commanded, *, speed: float | None = None) -> None:
+        """Start a straight move to ``commanded`` (3,) [mm] at ``speed`` [mm/s]."""
+
+    def wait_until_stopped(self) -> None:
+        """Block until the last move has finished and the machine has settled."""
+
+    def set_output(self, name: str, value: float) -> None:
+        """Switch a named output (``"laser"``, ``"leds"``), 0 = off, 1 = full on."""
+
+    @property
+    def position(self) -> np.ndarray:
+        """The last commanded position (3,) [mm]."""
+
+
+@runtime_checkable
+class Indicator(Protocol):
+    """A digital dial indicator: reading grows as the spindle is pushed in [mm]."""
+
+    travel: float
+    resolution: float
+
+    def read(self) -> float:
+        """One reading [mm]; raises IndicatorError when the device gives none."""
+
+
+@runtime_checkable
+class Clock(Protocol):
+    """Time source of a rig [s]: the wall clock, or the simulator's motion clock."""
+
+    def now(self) -> float:
+        """Seconds since an arbitrary origin."""
+
+
+class WallClock:
+    """The real time (``time.monotonic``)."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+
+@dataclass
+class Rig:
+    """The devices of one measurement setup.
+
+    Attributes
+    ----------
+    machine : Machine
+    indicator : Indicator or None
+    clock : Clock
+        Measurement time: simulated seconds on the simulator, real ones on hardware.
+    name : str
+        Identifies the machine in session metadata.
+    info : dict
+        Free description (kind, spec, ports) stored in session metadata.
+    """
+
+    machine: Machine
+    indicator: Indicator | None = None
+    clock: Clock = field(default_factory=WallClock)
+    name: str = "machine"
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def close(self) -> None:
+        for dev in (self.machine, self.indicator):
+            close = getattr(dev, "close", None)
+            if callable(close):
+                close()
+
+
+class CompensatedMachine:
+    """A Machine that takes physical targets and sends compensated commands.
+
+    Wraps another Machine; every ``move_to(target)`` sends
+    ``compensation.command_from_physical(target)``. Procedures drive it like any
+    Machine, which is how verification runs measure a calibrated machine.
+    """
+
+    def __init__(self, machine: Machine, compensation, *, extrapolate: bool = False):
+        self.inner = machine
+        self.compensation = compensation
+        self.extrapolate = extrapolate
+        self._target = None
+
+    def home(self) -> None:
+        self.inner.home()
+
+    def move_to(self, commanded, *, speed: float | None = None) -> None:
+        target = np.asarray(commanded, dtype=float)
+        cmd = self.compensation.command_from_physical(target[None, :], extrapolate=self.extrapolate)[0]
+        self.inner.move_to(cmd, speed=speed)
+        self._target = target
+
+    def wait_until_stopped(self) -> None:
+        self.inner.wait_until_stopped()
+
+    def set_output(self, name: str, value: float) -> None:
+        self.inner.set_output(name, value)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self._target.copy() if self._target is not None else self.inner.position

@@ -1,0 +1,285 @@
+"""Linear-delta kinematics: the controller's h (inverse) and g (forward).
+
+A linear delta has three vertical (possibly tilted) towers. Carriage ``k`` slides
+along tower ``k``; a pair of parallel rods of length ``L_k`` joins it to the
+effector. With the effector and carriage joint offsets folded into the tower
+radius (the "delta radius" of Klipper and RepRapFirmware), the constraint is
+
+.. math:: \\lVert C_k(q_k) - p \\rVert = L_k, \\qquad
+          C_k(q_k) = B_k + (s_k q_k + o_k)\\,u_k,
+
+with ``B_k`` the tower foot at radius ``R`` and angle ``theta_k`` in the z = 0
+plane, ``u_k`` the unit tower direction (vertical, or tilted), ``s_k`` the
+carriage scale (steps-per-mm error), ``o_k`` the endstop offset, and ``p`` the
+effector reference point. The tool centre point (TCP) is ``p + tool_offset``.
+
+The inverse ``h`` is a quadratic per tower; the forward ``g`` is the closed-form
+intersection of three spheres (trilateration), exact for tilted towers too.
+
+Frames: machine frame, z up, origin in the table plane at the workspace centre.
+Units: mm and degrees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+__all__ = [
+    "DeltaGeometry",
+    "UnreachableError",
+    "carriages_from_position",
+    "position_from_carriages",
+]
+
+
+class UnreachableError(ValueError):
+    """A position (or carriage triple) has no solution for this geometry.
+
+    Attributes
+    ----------
+    indices : ndarray of int
+        Row indices of the offending input points.
+    """
+
+    def __init__(self, message: str, indices):
+        super().__init__(message)
+        self.indices = np.asarray(indices, dtype=int)
+
+
+def _triple(value, name: str) -> tuple[float, float, float]:
+    arr = np.broadcast_to(np.asarray(value, dtype=float), (3,))
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"DeltaGeometry.{name} must be finite, got {value!r}")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class DeltaGeometry:
+    """Geometry of a linear delta (nominal in the controller, or the true machine's).
+
+    Parameters
+    ----------
+    tower_radius : float
+        Delta radius R [mm]: horizontal distance from the centre to a tower foot,
+        less the effector joint radius.
+    rod_length : float or (3,) floats
+        Diagonal rod length L_k per tower [mm].
+    tower_angles : (3,) floats
+        Angular position theta_k of each tower foot [deg], counter-clockwise from +x.
+        Default (210, 330, 90): towers A, B, C as in Marlin and Klipper.
+    endstop_offset : (3,) floats
+        o_k [mm]: carriage height along the tower when the joint coordinate is 0.
+    tower_tilt_radial, tower_tilt_tangential : (3,) floats
+        Tilt of each tower from vertical [deg]: radial (top leaning outwards is
+        positive) and tangential (top leaning counter-clockwise is positive).
+    carriage_scale : (3,) floats
+        s_k [-]: travel per unit joint coordinate (1 = nominal steps per mm).
+    tool_offset : (3,) floats
+        TCP relative to the effector reference point [mm].
+    """
+
+    tower_radius: float = 175.0
+    rod_length: tuple[float, float, float] = (350.0, 350.0, 350.0)
+    tower_angles: tuple[float, float, float] = (210.0, 330.0, 90.0)
+    endstop_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tower_tilt_radial: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tower_tilt_tangential: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    carriage_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    tool_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False, hash=False)
+
+    def __post_init__(self):
+        if not (np.isfinite(self.tower_radius) and self.tower_radius > 0):
+            raise ValueError(f"DeltaGeometry.tower_radius must be a positive number [mm], got {self.tower_radius!r}")
+        for f in fields(self):
+            if f.name in ("tower_radius", "_cache"):
+                continue
+            object.__setattr__(self, f.name, _triple(getattr(self, f.name), f.name))
+        if min(self.rod_length) <= 0:
+            raise ValueError(f"DeltaGeometry.rod_length must be positive [mm], got {self.rod_length}")
+        if min(self.carriage_scale) <= 0:
+            raise ValueError(f"DeltaGeometry.carriage_scale must be positive, got {self.carriage_scale}")
+        object.__setattr__(self, "tower_radius", float(self.tower_radius))
+
+    # Derived arrays are cached: the simulator calls h and g once per move.
+    def _arrays(self):
+        c = self._cache
+        if not c:
+            th = np.radians(self.tower_angles)
+            radial = np.stack([np.cos(th), np.sin(th), np.zeros(3)], axis=1)
+            tangential = np.stack([-np.sin(th), np.cos(th), np.zeros(3)], axis=1)
+            a = np.radians(self.tower_tilt_radial)
+            b = np.radians(self.tower_tilt_tangential)
+            u = (np.tan(a)[:, None] * radial + np.tan(b)[:, None] * tangential
+                 + np.array([0.0, 0.0, 1.0]))
+            u /= np.linalg.norm(u, axis=1, keepdims=True)
+            c["feet"] = self.tower_radius * radial
+            c["u"] = u
+            c["L"] = np.array(self.rod_length)
+            c["s"] = np.array(self.carriage_scale)
+            c["o"] = np.array(self.endstop_offset)
+            c["tool"] = np.array(self.tool_offset)
+        return c
+
+    @property
+    def tower_feet(self) -> np.ndarray:
+        """(3, 3) tower foot positions B_k [mm]."""
+        return self._arrays()["feet"].copy()
+
+    @property
+    def tower_directions(self) -> np.ndarray:
+        """(3, 3) unit tower directions u_k."""
+        return self._arrays()["u"].copy()
+
+    def replace(self, **changes) -> "DeltaGeometry":
+        """A copy with some fields changed (``dataclasses.replace``)."""
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """Plain-data form (for JSON and TOML)."""
+        out = {}
+        for f in fields(self):
+            if f.name == "_cache":
+                continue
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    # h and g as methods too, so a geometry reads as the controller's model.
+    def carriages_from_position(self, position) -> np.ndarray:
+        return carriages_from_position(self, position)
+
+    def position_from_carriages(self, carriages) -> np.ndarray:
+        return position_from_carriages(self, carriages)
+
+
+def _as_points(a, name: str) -> tuple[np.ndarray, bool]:
+    arr = np.asarray(a, dtype=float)
+    single = arr.ndim == 1
+    arr = np.atleast_2d(arr)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3) or (3,), got {np.shape(a)}")
+    return arr, single
+
+
+def _describe(points: np.ndarray, bad: np.ndarray, limit: int = 5) -> str:
+    idx = np.flatnonzero(bad)
+    shown = ", ".join(f"#{i} ({points[i, 0]:.3f}, {points[i, 1]:.3f}, {points[i, 2]:.3f})"
+                      for i in idx[:limit])
+    more = f" and {idx.size - limit} more" if idx.size > limit else ""
+    return f"{idx.size} point(s): {shown}{more}"
+
+
+def carriages_from_position(geometry: DeltaGeometry, position) -> np.ndarray:
+    """Inverse kinematics h: TCP position -> joint (carriage) coordinates.
+
+    Parameters
+    ----------
+    geometry : DeltaGeometry
+    position : (N, 3) or (3,) array_like
+        TCP positions in the machine frame [mm].
+
+    Returns
+    -------
+    carriages : (N, 3) or (3,) ndarray
+        Joint coordinates q_k [mm] of towers A, B, C.
+
+    Raises
+    ------
+    UnreachableError
+        If a position is farther than a rod length from a tower, or not finite.
+
+    Examples
+    --------
+    >>> g = DeltaGeometry(tower_radius=100.0, rod_length=200.0)
+    >>> q = carriages_from_position(g, [0.0, 0.0, 0.0])
+    >>> bool(np.allclose(q, np.sqrt(200.0**2 - 100.0**2)))
+    True
+    """
+    r, single = _as_points(position, "position")
+    c = geometry._arrays()
+    p = r - c["tool"]
+    feet, u = c["feet"], c["u"]
+    # Component arithmetic on (N, 3) arrays: a third of the time of einsum forms.
+    dx = p[:, 0:1] - feet[:, 0]
+    dy = p[:, 1:2] - feet[:, 1]
+    dz = p[:, 2:3] - feet[:, 2]
+    ud = dx * u[:, 0] + dy * u[:, 1] + dz * u[:, 2]      # (N, 3 towers)
+    disc = ud * ud - (dx * dx + dy * dy + dz * dz) + c["L"] ** 2
+    bad = ~(disc >= 0).all(axis=1)
+    if bad.any():
+        raise UnreachableError(
+            "position outside the reachable workspace (a rod is too short to reach it): "
+            + _describe(r, bad), np.flatnonzero(bad))
+    q = (ud + np.sqrt(disc) - c["o"]) / c["s"]
+    return q[0] if single else q
+
+
+def position_from_carriages(geometry: DeltaGeometry, carriages) -> np.ndarray:
+    """Forward kinematics g: joint coordinates -> TCP position (closed form).
+
+    The effector point is the lower intersection of the three spheres of radius
+    L_k about the carriage joints, exact for tilted towers.
+
+    Parameters
+    ----------
+    geometry : DeltaGeometry
+    carriages : (N, 3) or (3,) array_like
+        Joint coordinates q_k [mm].
+
+    Returns
+    -------
+    position : (N, 3) or (3,) ndarray
+        TCP positions [mm].
+
+    Raises
+    ------
+    UnreachableError
+        If the three spheres do not meet (carriage heights inconsistent with the rods).
+
+    Examples
+    --------
+    >>> g = DeltaGeometry()
+    >>> r = np.array([[10.0, -20.0, 5.0]])
+    >>> bool(np.allclose(position_from_carriages(g, carriages_from_position(g, r)), r))
+    True
+    """
+    q, single = _as_points(carriages, "carriages")
+    c = geometry._arrays()
+    a = c["s"] * q + c["o"]                              # (N, 3) travel along towers
+    feet, u, L = c["feet"], c["u"], c["L"]
+    # Carriage joints P_k = B_k + a_k u_k, as (N,) component arrays.
+    P = [[feet[k, j] + a[:, k] * u[k, j] for j in range(3)] for k in range(3)]
+
+    def sub(A, B):
+        return [A[0] - B[0], A[1] - B[1], A[2] - B[2]]
+
+    def dot(A, B):
+        return A[0] * B[0] + A[1] * B[1] + A[2] * B[2]
+
+    e21 = sub(P[1], P[0])
+    e31 = sub(P[2], P[0])
+    d = np.sqrt(dot(e21, e21))
+    ex = [v / d for v in e21]
+    i = dot(ex, e31)
+    t = [e31[j] - i * ex[j] for j in range(3)]
+    jn = np.sqrt(dot(t, t))
+    ey = [v / jn for v in t]
+    ez = [ex[1] * ey[2] - ex[2] * ey[1], ex[2] * ey[0] - ex[0] * ey[2], ex[0] * ey[1] - ex[1] * ey[0]]
+    x = (L[0] ** 2 - L[1] ** 2 + d * d) / (2 * d)
+    y = (L[0] ** 2 - L[2] ** 2 + i * i + jn * jn) / (2 * jn) - (i / jn) * x
+    z2 = L[0] ** 2 - x * x - y * y
+    bad = ~(z2 >= 0)
+    if bad.any():
+        raise UnreachableError(
+            "carriage positions have no effector solution (the rods cannot meet): "
+            + _describe(q, bad), np.flatnonzero(bad))
+    # Take the intersection below the carriages: flip ez where it points up.
+    z = np.where(ez[2] > 0, -1.0, 1.0) * np.sqrt(z2)
+    p = np.empty_like(q)
+    for j in range(3):
+        p[:, j] = P[0][j] + x * ex[j] + y * ey[j] + z * ez[j]
+    r = p + c["tool"]
+    return r[0] if single else r

@@ -1,0 +1,64 @@
+"""The oracle: a compensation that inverts the simulator's true error exactly.
+
+It is the one consumer of ground truth outside the tests. Run through the same
+verification protocol as any fitted scheme, it shows the noise floor (noise,
+quantisation, backlash scatter) that no scheme can beat, so each scheme's result
+reads as a ratio to it.
+
+Reference frames: x and y are the machine frame; z is height above the table
+surface, because the z step levels the machine to the table (the paper's
+"ground-truth plane"): a flat-table error is part of what the z map corrects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .world import SimWorld
+
+__all__ = ["OracleCompensation"]
+
+
+class OracleCompensation:
+    """Exact inverse of the true position map (deterministic part).
+
+    Parameters
+    ----------
+    world : SimWorld
+    directions : (3,) floats
+        Direction of the last carriage motion before a reading (+1 up, -1 down);
+        the z protocol feeds down onto the table, so (-1, -1, -1).
+    tol : float
+        Convergence tolerance of the fixed-point inversion [mm].
+    """
+
+    name = "oracle"
+
+    def __init__(self, world: SimWorld, directions=(-1.0, -1.0, -1.0), tol: float = 1e-10):
+        self.world = world
+        self.directions = tuple(float(d) for d in directions)
+        self.tol = tol
+
+    def physical_from_command(self, commanded) -> np.ndarray:
+        """(N, 3) commands -> (N, 3) physical positions, z above the table [mm]."""
+        p = self.world.true_position_map(commanded, self.directions)
+        p[:, 2] -= self.world.table_height(p[:, :2]) - self.world.spec.table.z
+        return p
+
+    def command_from_physical(self, targets, *, extrapolate: bool = True) -> np.ndarray:
+        """(N, 3) or (3,) physical targets -> commands [mm] (fixed-point iteration)."""
+        t = np.asarray(targets, dtype=float)
+        single = t.ndim == 1
+        t = np.atleast_2d(t)
+        r = t.copy()
+        for _ in range(50):
+            step = t - self.physical_from_command(r)
+            r += step
+            if np.max(np.abs(step)) < self.tol:
+                break
+        return r[0] if single else r
+
+    def deviation(self, targets) -> np.ndarray:
+        """Delta r^d = f_m^-1(r^d) - r^d at (N, 3) targets [mm] (eq. 7), exactly."""
+        t = np.atleast_2d(np.asarray(targets, dtype=float))
+        return self.command_from_physical(t) - t

@@ -1,0 +1,365 @@
+"""MachineSpec: everything that defines a simulated machine, loadable from TOML.
+
+A researcher describes a machine in a file::
+
+    name = "my_delta"
+    seed = 7
+
+    [nominal]               # what the controller believes (its h and g)
+    tower_radius = 175.0
+    rod_length = 350.0
+
+    [true]                  # what the machine really is; fields not given = nominal
+    tower_radius = 175.6
+    endstop_offset = [0.9, -0.4, 0.2]
+
+    [[errors.bumps]]        # non-geometric displacement terms [mm]
+    center = [40.0, -30.0]
+    sigma = 60.0
+    amplitude = [0.05, -0.02, 0.01]
+
+and loads it with :func:`load_machine_spec` or ``pkmcal demo --machine my_delta.toml``.
+Every field, its unit and its default are listed in ``SCHEMA`` below.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from ..kinematics import DeltaGeometry
+from ..workspace import PAPER_RADIUS
+from .errors import Bump, ErrorField, Wave
+
+__all__ = [
+    "MachineSpec", "MachineSpecError", "MotionModel", "TableSpec", "IndicatorSpec",
+    "load_machine_spec", "machine_spec_from_dict", "preset_names", "SCHEMA",
+]
+
+
+class MachineSpecError(ValueError):
+    """A machine description is malformed; the message names the source and the field."""
+
+
+@dataclass(frozen=True)
+class MotionModel:
+    """Motion-time model of the controller (trapezoidal velocity profiles).
+
+    speed : rapid speed [mm/s]; acceleration [mm/s^2]; feed_speed : speed of the
+    z feed onto the indicator [mm/s]; settle_time : wait after each stop [s];
+    home_time : duration of a homing cycle [s].
+    """
+
+    speed: float = 100.0
+    acceleration: float = 1000.0
+    feed_speed: float = 10.0
+    settle_time: float = 0.3
+    home_time: float = 15.0
+
+    def move_time(self, distance: float, speed: float | None = None) -> float:
+        """Duration of a point-to-point move of ``distance`` [mm] [s]."""
+        v = self.speed if speed is None else speed
+        a = self.acceleration
+        if distance <= 0:
+            return 0.0
+        if distance < v * v / a:  # triangular profile: never reaches v
+            return 2.0 * math.sqrt(distance / a)
+        return distance / v + v / a
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """The table (or the glass sheet on it) that the indicator touches.
+
+    z : height of its nominal plane [mm]; tilt_x, tilt_y : slope about the y and
+    x axes [deg]; flatness : bumps of height (amplitude [mm], sigma [mm]) that
+    make it not quite flat.
+    """
+
+    z: float = 0.0
+    tilt_x: float = 0.0
+    tilt_y: float = 0.0
+    flatness: tuple[Bump, ...] = ()
+
+    def height(self, xy) -> "Any":
+        """Surface height (N,) [mm] at (N, 2) points [mm]."""
+        import numpy as np
+
+        xy = np.atleast_2d(np.asarray(xy, dtype=float))
+        h = (self.z + np.tan(np.radians(self.tilt_x)) * xy[:, 0]
+             + np.tan(np.radians(self.tilt_y)) * xy[:, 1])
+        for b in self.flatness:
+            h = h + b.displacement(xy)[:, 2]
+        return h
+
+
+@dataclass(frozen=True)
+class IndicatorSpec:
+    """A Digimatic dial indicator on its mount.
+
+    resolution [mm]; travel [mm] (spindle stroke); noise : reading noise sigma
+    [mm]; read_time [s]; preload : how far the spindle sticks out below the TCP,
+    i.e. the reading when the TCP is exactly on the table [mm]; offset : lateral
+    misalignment of the spindle from the tool axis (x, y) [mm].
+    """
+
+    resolution: float = 0.001
+    travel: float = 12.7
+    noise: float = 0.0005
+    read_time: float = 0.1
+    preload: float = 5.0
+    offset: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class MachineSpec:
+    """A simulated machine: nominal and true geometry, error terms, devices.
+
+    Attributes
+    ----------
+    name : str
+    nominal : DeltaGeometry
+        The controller's model (its h and g).
+    true : DeltaGeometry
+        The real machine's geometry (g*), known only to the simulator.
+    errors : ErrorField
+        Non-geometric displacement of the TCP [mm].
+    backlash : (3,) floats
+        Lost motion per carriage on reversal [mm].
+    repeatability : float
+        Sigma of the carriage position at each stop [mm].
+    motion, table, indicator : see their classes.
+    workspace_radius : float
+        Radius of the usable circular workspace base [mm].
+    seed : int
+        Seed of the machine's random generator (noise).
+    """
+
+    name: str = "custom"
+    description: str = ""
+    nominal: DeltaGeometry = field(default_factory=DeltaGeometry)
+    true: DeltaGeometry = field(default_factory=DeltaGeometry)
+    errors: ErrorField = field(default_factory=ErrorField)
+    backlash: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    repeatability: float = 0.0
+    motion: MotionModel = field(default_factory=MotionModel)
+    table: TableSpec = field(default_factory=TableSpec)
+    indicator: IndicatorSpec = field(default_factory=IndicatorSpec)
+    workspace_radius: float = PAPER_RADIUS
+    z_min: float = -5.0
+    z_max: float = 300.0
+    seed: int = 0
+
+    def replace(self, **changes) -> "MachineSpec":
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """Plain data, in the same layout as the TOML file."""
+        return {
+            "name": self.name, "description": self.description, "seed": self.seed,
+            "workspace": {"radius": self.workspace_radius, "z_min": self.z_min, "z_max": self.z_max},
+            "nominal": self.nominal.to_dict(), "true": self.true.to_dict(),
+            "errors": self.errors.to_dict(),
+            "backlash": {"carriages": list(self.backlash)},
+            "noise": {"repeatability": self.repeatability},
+            "motion": dict(vars(self.motion)),
+            "table": {"z": self.table.z, "tilt_x": self.table.tilt_x, "tilt_y": self.table.tilt_y,
+                      "flatness": [{"center": list(b.center), "sigma": b.sigma,
+                                    "amplitude": b.amplitude[2]} for b in self.table.flatness]},
+            "indicator": {**vars(self.indicator), "offset": list(self.indicator.offset)},
+        }
+
+
+# ---------------------------------------------------------------- validation
+
+NUM, POS, NONNEG, TRIPLE, PAIR, INT, STR = "number", "positive", "non-negative", "triple", "pair", "int", "str"
+GEOMETRY = {
+    "tower_radius": POS, "rod_length": TRIPLE, "tower_angles": TRIPLE, "endstop_offset": TRIPLE,
+    "tower_tilt_radial": TRIPLE, "tower_tilt_tangential": TRIPLE, "carriage_scale": TRIPLE,
+    "tool_offset": TRIPLE,
+}
+BUMP = {"center": PAIR, "sigma": POS, "amplitude": TRIPLE}
+WAVE = {"direction": NUM, "wavelength": POS, "phase": NUM, "amplitude": TRIPLE}
+FLAT = {"center": PAIR, "sigma": POS, "amplitude": NUM}
+SCHEMA: dict[str, Any] = {
+    "name": STR, "description": STR, "seed": INT,
+    "workspace": {"radius": POS, "z_min": NUM, "z_max": NUM},
+    "nominal": GEOMETRY, "true": GEOMETRY,
+    "errors": {"bumps": [BUMP], "waves": [WAVE]},
+    "backlash": {"carriages": TRIPLE},
+    "noise": {"repeatability": NONNEG},
+    "motion": {"speed": POS, "acceleration": POS, "feed_speed": POS, "settle_time": NONNEG, "home_time": NONNEG},
+    "table": {"z": NUM, "tilt_x": NUM, "tilt_y": NUM, "flatness": [FLAT]},
+    "indicator": {"resolution": POS, "travel": POS, "noise": NONNEG, "read_time": NONNEG,
+                  "preload": NUM, "offset": PAIR},
+}
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check(value, kind, where: str, source: str):
+    def fail(msg):
+        raise MachineSpecError(f"{source}: field '{where}': {msg}")
+
+    if isinstance(kind, dict):
+        if not isinstance(value, dict):
+            fail(f"must be a table (section), got {type(value).__name__}")
+        for key, v in value.items():
+            if key not in kind:
+                close = difflib.get_close_matches(key, list(kind), n=1)
+                hint = f" (did you mean '{close[0]}'?)" if close else f"; known fields: {', '.join(kind)}"
+                raise MachineSpecError(f"{source}: unknown field '{where + '.' if where else ''}{key}'{hint}")
+            _check(v, kind[key], f"{where + '.' if where else ''}{key}", source)
+        return
+    if isinstance(kind, list):
+        if not isinstance(value, list):
+            fail("must be an array of tables (use [[...]] in TOML)")
+        for i, item in enumerate(value):
+            _check(item, kind[0], f"{where}[{i}]", source)
+        return
+    if kind == STR:
+        if not isinstance(value, str):
+            fail(f"must be a string, got {value!r}")
+    elif kind == INT:
+        if not isinstance(value, int) or isinstance(value, bool):
+            fail(f"must be a whole number, got {value!r}")
+    elif kind in (NUM, POS, NONNEG):
+        if not _is_num(value):
+            fail(f"must be a number, got {value!r}")
+        if kind == POS and value <= 0:
+            fail(f"must be positive, got {value!r}")
+        if kind == NONNEG and value < 0:
+            fail(f"must not be negative, got {value!r}")
+    elif kind == TRIPLE:
+        ok = _is_num(value) or (isinstance(value, list) and len(value) == 3 and all(map(_is_num, value)))
+        if not ok:
+            fail(f"must be a number or a list of 3 numbers (towers A, B, C / x, y, z), got {value!r}")
+    elif kind == PAIR:
+        if not (isinstance(value, list) and len(value) == 2 and all(map(_is_num, value))):
+            fail(f"must be a list of 2 numbers [x, y], got {value!r}")
+
+
+def _triple(v):
+    return tuple(float(x) for x in v) if isinstance(v, list) else (float(v),) * 3
+
+
+def _geometry(d: dict, base: DeltaGeometry | None, source: str, where: str) -> DeltaGeometry:
+    kw = {k: (_triple(v) if GEOMETRY[k] == TRIPLE else float(v)) for k, v in d.items()}
+    try:
+        return base.replace(**kw) if base is not None else DeltaGeometry(**kw)
+    except ValueError as exc:
+        raise MachineSpecError(f"{source}: section '{where}': {exc}") from None
+
+
+def machine_spec_from_dict(data: dict, source: str = "<dict>") -> MachineSpec:
+    """Build a MachineSpec from plain data (the TOML layout), validating every field.
+
+    Raises
+    ------
+    MachineSpecError
+        Naming ``source`` and the offending field.
+    """
+    _check(data, SCHEMA, "", source)
+    nominal = _geometry(data.get("nominal", {}), None, source, "nominal")
+    true = _geometry(data.get("true", {}), nominal, source, "true")
+    err = data.get("errors", {})
+    errors = ErrorField(
+        bumps=tuple(Bump(tuple(b["center"]), float(b["sigma"]), _triple(b["amplitude"]))
+                    for b in err.get("bumps", [])),
+        waves=tuple(Wave(float(w["direction"]), float(w["wavelength"]), float(w["phase"]),
+                         _triple(w["amplitude"])) for w in err.get("waves", [])),
+    )
+    missing = [f"errors.{kind}[{i}].{k}" for kind, schema in (("bumps", BUMP), ("waves", WAVE))
+               for i, item in enumerate(err.get(kind, [])) for k in schema if k not in item]
+    t = data.get("table", {})
+    missing += [f"table.flatness[{i}].{k}" for i, item in enumerate(t.get("flatness", []))
+                for k in FLAT if k not in item]
+    if missing:
+        raise MachineSpecError(f"{source}: missing field '{missing[0]}'")
+    table = TableSpec(z=float(t.get("z", 0.0)), tilt_x=float(t.get("tilt_x", 0.0)),
+                      tilt_y=float(t.get("tilt_y", 0.0)),
+                      flatness=tuple(Bump(tuple(b["center"]), float(b["sigma"]), (0.0, 0.0, float(b["amplitude"])))
+                                     for b in t.get("flatness", [])))
+    ind = dict(data.get("indicator", {}))
+    if "offset" in ind:
+        ind["offset"] = tuple(float(v) for v in ind["offset"])
+    indicator = IndicatorSpec(**ind)
+    ws = data.get("workspace", {})
+    spec = MachineSpec(
+        name=data.get("name", "custom"), description=data.get("description", ""),
+        nominal=nominal, true=true, errors=errors,
+        backlash=_triple(data.get("backlash", {}).get("carriages", 0.0)),
+        repeatability=float(data.get("noise", {}).get("repeatability", 0.0)),
+        motion=MotionModel(**{k: float(v) for k, v in data.get("motion", {}).items()}),
+        table=table, indicator=indicator,
+        workspace_radius=float(ws.get("radius", PAPER_RADIUS)),
+        z_min=float(ws.get("z_min", -5.0)), z_max=float(ws.get("z_max", 300.0)),
+        seed=int(data.get("seed", 0)),
+    )
+    if spec.z_min >= spec.z_max:
+        raise MachineSpecError(f"{source}: field 'workspace.z_min' ({spec.z_min}) must be below "
+                               f"'workspace.z_max' ({spec.z_max})")
+    if min(spec.backlash) < 0:
+        raise MachineSpecError(f"{source}: field 'backlash.carriages' must not be negative, got {spec.backlash}")
+    if not 0 < spec.indicator.preload < spec.indicator.travel:
+        raise MachineSpecError(f"{source}: field 'indicator.preload' ({spec.indicator.preload} mm) must lie "
+                               f"within the indicator travel (0, {spec.indicator.travel}) mm")
+    _check_reachable(spec, source)
+    return spec
+
+
+def _check_reachable(spec: MachineSpec, source: str):
+    import numpy as np
+
+    from ..kinematics import UnreachableError
+
+    a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    ring = np.column_stack([spec.workspace_radius * np.cos(a), spec.workspace_radius * np.sin(a), np.zeros_like(a)])
+    for label, geom in (("nominal", spec.nominal), ("true", spec.true)):
+        try:
+            geom.carriages_from_position(ring)
+        except UnreachableError as exc:
+            raise MachineSpecError(
+                f"{source}: workspace.radius {spec.workspace_radius} mm does not fit the {label} geometry "
+                f"(tower_radius {geom.tower_radius}, rod_length {geom.rod_length}): {exc}. "
+                "Use a smaller radius or longer rods.") from None
+
+
+def load_machine_spec(path_or_name) -> MachineSpec:
+    """Load a MachineSpec from a TOML file, or a preset by name (e.g. ``"paper_like"``).
+
+    Raises
+    ------
+    MachineSpecError
+        The file is missing or not TOML (with line and column), or a field is wrong.
+    """
+    if isinstance(path_or_name, MachineSpec):
+        return path_or_name
+    s = str(path_or_name)
+    if s in preset_names():
+        text = resources.files("pkmcal.sim").joinpath("presets", f"{s}.toml").read_text(encoding="utf-8")
+        return machine_spec_from_dict(tomllib.loads(text), source=f"preset '{s}'")
+    path = Path(s)
+    if not path.is_file():
+        raise MachineSpecError(f"machine file '{path}' not found; give a TOML file or one of the presets: "
+                               f"{', '.join(preset_names())}")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise MachineSpecError(f"{path}: not a text file ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise MachineSpecError(f"{path}: not valid TOML: {exc}") from None
+    return machine_spec_from_dict(data, source=str(path))
+
+
+def preset_names() -> list[str]:
+    """Names of the machine presets shipped with pkmcal."""
+    folder = resources.files("pkmcal.sim").joinpath("presets")
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))

@@ -1,0 +1,127 @@
+"""The simulated world: a linear delta with its real errors, its table and its tools.
+
+The controller side uses the nominal geometry (h); the carriages then land with
+backlash and repeatability noise, and the effector goes where the *true*
+geometry (g*) and the non-geometric error field put it. Devices
+(:mod:`pkmcal.drivers.sim`) are views on one ``SimWorld``: the indicator reads
+the spindle compression that follows from where the tip really is.
+
+Only the devices, the oracle and the ground-truth tests may look at the
+``true_*`` methods; procedures and analysis must not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..kinematics import UnreachableError
+from .spec import MachineSpec, load_machine_spec
+
+__all__ = ["SimWorld", "EnvelopeError"]
+
+
+class EnvelopeError(ValueError):
+    """A command outside the machine's envelope (unreachable, or z out of range)."""
+
+
+class SimWorld:
+    """State of one simulated machine and its surroundings.
+
+    Parameters
+    ----------
+    spec : MachineSpec or str
+        The machine, or a preset name / TOML path.
+    rng : numpy.random.Generator, optional
+        Noise source; default ``default_rng(spec.seed)``.
+    """
+
+    def __init__(self, spec: MachineSpec | str = "paper_like", rng: np.random.Generator | None = None):
+        self.spec = load_machine_spec(spec)
+        self.rng = rng if rng is not None else np.random.default_rng(self.spec.seed)
+        self.time = 0.0                       # simulated seconds
+        self.outputs: dict[str, float] = {}
+        s = self.spec
+        self._backlash = np.asarray(s.backlash, dtype=float)
+        self.home()
+
+    # ------------------------------------------------------------ motion
+    def home(self) -> None:
+        """Homing: carriages run up to the endstops, so the last motion is upwards."""
+        s = self.spec
+        self._dir = np.ones(3)
+        park = np.array([0.0, 0.0, min(s.z_max, 100.0)])
+        self._commanded = park
+        self._q_cmd = s.nominal.carriages_from_position(park)
+        self._q_true = self._q_cmd - 0.5 * self._dir * self._backlash
+        self._tcp = None
+        self.time += s.motion.home_time
+
+    def move(self, commanded, speed: float | None = None) -> float:
+        """Execute a move; returns its duration [s].
+
+        Raises
+        ------
+        EnvelopeError
+            The command is unreachable with the controller's geometry or outside
+            the z range; nothing moves.
+        """
+        s = self.spec
+        r = np.asarray(commanded, dtype=float).reshape(3)
+        if not np.all(np.isfinite(r)):
+            raise EnvelopeError(f"move to {r.tolist()} refused: not a finite position")
+        if not s.z_min <= r[2] <= s.z_max:
+            raise EnvelopeError(f"move to ({r[0]:.3f}, {r[1]:.3f}, {r[2]:.3f}) refused: z outside the "
+                                f"machine's range [{s.z_min}, {s.z_max}] mm")
+        try:
+            q = s.nominal.carriages_from_position(r)
+        except UnreachableError as exc:
+            raise EnvelopeError(f"move to ({r[0]:.3f}, {r[1]:.3f}, {r[2]:.3f}) refused: {exc}") from None
+        dq = q - self._q_cmd
+        moving = np.abs(dq) > 1e-9
+        self._dir = np.where(moving, np.sign(dq), self._dir)
+        noise = self.rng.normal(0.0, s.repeatability, 3) if s.repeatability > 0 else 0.0
+        self._q_true = q - 0.5 * self._dir * self._backlash + noise
+        self._q_cmd = q
+        duration = s.motion.move_time(float(np.linalg.norm(r - self._commanded)), speed)
+        self._commanded = r
+        self._tcp = None
+        self.time += duration
+        return duration
+
+    def settle(self) -> None:
+        self.time += self.spec.motion.settle_time
+
+    @property
+    def commanded(self) -> np.ndarray:
+        return self._commanded.copy()
+
+    # ------------------------------------------------------------ truth
+    def true_tcp(self) -> np.ndarray:
+        """Where the TCP really is now (3,) [mm]. Ground truth."""
+        if self._tcp is None:
+            s = self.spec
+            p = s.true.position_from_carriages(self._q_true)
+            self._tcp = p + s.errors.displacement(p[None, :])[0]
+        return self._tcp.copy()
+
+    def true_position_map(self, commanded, directions=(-1.0, -1.0, -1.0)) -> np.ndarray:
+        """Deterministic g*(h(r^d)) for (N, 3) commands, carriages approached in
+        ``directions`` (+1 up, -1 down), without noise. Ground truth."""
+        s = self.spec
+        q = s.nominal.carriages_from_position(np.atleast_2d(commanded))
+        q = q - 0.5 * np.asarray(directions, dtype=float) * self._backlash
+        p = s.true.position_from_carriages(q)
+        return p + s.errors.displacement(p)
+
+    def table_height(self, xy) -> np.ndarray:
+        """Table surface height (N,) [mm] at (N, 2) points. Ground truth."""
+        return self.spec.table.height(xy)
+
+    # ------------------------------------------------------------ sensing
+    def indicator_compression(self) -> float:
+        """Spindle compression [mm] of the indicator in its mount, before the
+        indicator's own noise, clamped to its travel."""
+        ind = self.spec.indicator
+        tip = self.true_tcp() + np.array([ind.offset[0], ind.offset[1], -ind.preload])
+        c = float(self.table_height(tip[None, :2])[0] - tip[2])
+        return min(max(c, 0.0), ind.travel)

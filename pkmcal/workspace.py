@@ -1,0 +1,149 @@
+"""Workspace grids and measurement paths.
+
+The paper discretises the circular base of the workspace with a centred square
+lattice (5 mm spacing in a circle of radius 127.49 mm gives 2053 points; 2.5 mm
+gives 8161) and scans it along a zig-zag path, forward and reverse.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["CircularGrid", "PAPER_RADIUS", "zigzag_order", "cycle_plan", "z_touch_moves"]
+
+PAPER_RADIUS = 127.49
+"""Radius of the paper's circular workspace base [mm]."""
+
+
+@dataclass(frozen=True)
+class CircularGrid:
+    """A centred square lattice clipped to a circle.
+
+    Parameters
+    ----------
+    radius : float
+        Circle radius [mm].
+    spacing : float
+        Lattice spacing [mm].
+    z : float
+        Height of the grid plane [mm].
+    center : (2,) floats
+        Circle centre (x, y) [mm].
+
+    Examples
+    --------
+    >>> CircularGrid(127.49, 5.0).size
+    2053
+    >>> CircularGrid(127.49, 2.5).size
+    8161
+    """
+
+    radius: float
+    spacing: float
+    z: float = 0.0
+    center: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self):
+        if not (np.isfinite(self.radius) and self.radius > 0):
+            raise ValueError(f"grid radius must be a positive number [mm], got {self.radius!r}")
+        if not (np.isfinite(self.spacing) and self.spacing > 0):
+            raise ValueError(f"grid spacing must be a positive number [mm], got {self.spacing!r}")
+        if self.spacing > self.radius:
+            raise ValueError(f"grid spacing {self.spacing} mm is larger than the radius {self.radius} mm: "
+                             "the grid would hold a single point; choose a smaller spacing")
+        object.__setattr__(self, "center", (float(self.center[0]), float(self.center[1])))
+
+    @property
+    def indices(self) -> np.ndarray:
+        """(N, 2) int lattice indices (i, j), x = cx + i*spacing, row-major in j then i."""
+        n = int(np.floor(self.radius / self.spacing + 1e-9))
+        i, j = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="xy")
+        i, j = i.ravel(), j.ravel()
+        # Tolerance so that a point exactly on the circle counts whatever the rounding.
+        keep = (i * i + j * j) * self.spacing ** 2 <= self.radius ** 2 * (1 + 1e-12)
+        return np.stack([i[keep], j[keep]], axis=1)
+
+    @property
+    def size(self) -> int:
+        return len(self.indices)
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N, 3) grid points [mm] in lattice order."""
+        ij = self.indices
+        xy = ij * self.spacing + np.asarray(self.center)
+        return np.column_stack([xy, np.full(len(xy), float(self.z))])
+
+    def to_dict(self) -> dict:
+        return {"radius": self.radius, "spacing": self.spacing, "z": self.z, "center": list(self.center)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CircularGrid":
+        return cls(radius=float(d["radius"]), spacing=float(d["spacing"]), z=float(d.get("z", 0.0)),
+                   center=tuple(d.get("center", (0.0, 0.0))))
+
+
+def zigzag_order(grid: CircularGrid) -> np.ndarray:
+    """Indices into ``grid.points`` along a zig-zag (boustrophedon) path.
+
+    Rows of constant y are scanned from low to high y; x runs left to right on
+    even rows and right to left on odd ones, as in the paper's Figure 1(c).
+
+    Returns
+    -------
+    order : (N,) ndarray of int
+    """
+    ij = grid.indices
+    rows = np.unique(ij[:, 1])
+    order = []
+    for k, jrow in enumerate(rows):
+        sel = np.flatnonzero(ij[:, 1] == jrow)
+        sel = sel[np.argsort(ij[sel, 0])]
+        order.append(sel if k % 2 == 0 else sel[::-1])
+    return np.concatenate(order)
+
+
+def cycle_plan(grid: CircularGrid, cycles: int, directions: str = "alternate") -> list[tuple[int, str, np.ndarray]]:
+    """The measurement cycles: (cycle number, "forward"/"reverse", point order).
+
+    Parameters
+    ----------
+    cycles : int
+        Number of cycles (the paper: 6).
+    directions : {"alternate", "blocks", "forward"}
+        "alternate": forward, reverse, forward, ...; "blocks": the first half
+        forward and the second half reverse (the paper's 3 + 3); "forward": all forward.
+    """
+    if int(cycles) != cycles or cycles < 1:
+        raise ValueError(f"cycles must be a whole number >= 1, got {cycles!r}")
+    base = zigzag_order(grid)
+    plan = []
+    for c in range(int(cycles)):
+        if directions == "alternate":
+            rev = c % 2 == 1
+        elif directions == "blocks":
+            rev = c >= (cycles + 1) // 2
+        elif directions == "forward":
+            rev = False
+        else:
+            raise ValueError(f"directions must be 'alternate', 'blocks' or 'forward', got {directions!r}")
+        plan.append((c, "reverse" if rev else "forward", base[::-1].copy() if rev else base.copy()))
+    return plan
+
+
+def z_touch_moves(point, retreat: float) -> np.ndarray:
+    """The moves at one z grid point: approach above it, feed down onto it.
+
+    The retreat (back to ``z + retreat``) is the approach move of the next point,
+    so each touch is (above, on). Approaching from above makes every touch load
+    the carriages in the same direction, so backlash is the same at every point.
+
+    Returns
+    -------
+    moves : (2, 3) ndarray [mm]
+    """
+    p = np.asarray(point, dtype=float)
+    above = p + np.array([0.0, 0.0, float(retreat)])
+    return np.stack([above, p])
