@@ -1,0 +1,82 @@
+"""Fitting schemes for the deviation maps Δx^d, Δy^d, Δz^d as functions of (x, y).
+
+``SCHEMES`` maps scheme names to factories:
+
+- ``"cubic"``: :class:`PolynomialFitter` of degree 3 (the paper's eq. 9);
+- ``"poly"``: :class:`PolynomialFitter` with a ``degree`` keyword;
+- ``"bilinear"``: :class:`BilinearGridFitter` (section 4, 4 neighbouring nodes);
+- ``"bicubic"``: :class:`BicubicGridFitter`.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Callable
+
+from .base import Fitter, NotFittedError
+from .grid import BicubicGridFitter, BilinearGridFitter
+from .polynomial import PolynomialFitter, monomial_exponents
+
+__all__ = ["Fitter", "NotFittedError", "PolynomialFitter", "BilinearGridFitter", "BicubicGridFitter",
+           "make_fitter", "fitter_from_dict", "SCHEMES", "monomial_exponents"]
+
+
+def _cubic(**kwargs) -> PolynomialFitter:
+    if kwargs.get("degree", 3) != 3:
+        raise ValueError(f"scheme 'cubic' is degree 3; use scheme 'poly' for degree {kwargs['degree']!r}")
+    kwargs.pop("degree", None)
+    return PolynomialFitter(degree=3, **kwargs)
+
+
+SCHEMES: dict[str, Callable[..., Fitter]] = {
+    "cubic": _cubic,
+    "poly": PolynomialFitter,
+    "bilinear": BilinearGridFitter,
+    "bicubic": BicubicGridFitter,
+}
+
+
+def make_fitter(name: str, **kwargs) -> Fitter:
+    """A new, unfitted fitter of the named scheme.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`SCHEMES`.
+    **kwargs
+        Passed to the scheme's constructor (e.g. ``degree``, ``ridge``, ``spacing``).
+
+    Raises
+    ------
+    ValueError
+        If the name is unknown (the message lists the known names).
+    """
+    try:
+        factory = SCHEMES[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown fitting scheme {name!r}; known schemes: {', '.join(sorted(SCHEMES))}") from None
+    return factory(**kwargs)
+
+
+def fitter_from_dict(d: dict) -> Fitter:
+    """Rebuild a fitter from :meth:`Fitter.to_dict` output, dispatching on ``d["scheme"]``.
+
+    Raises
+    ------
+    ValueError
+        If ``d`` is not a dict, has no ``"scheme"``, the scheme is unknown, or
+        the stored state is inconsistent.
+    """
+    if not isinstance(d, dict):
+        raise ValueError(f"a fitter must be stored as a JSON object (dict), got {type(d).__name__}")
+    if "scheme" not in d:
+        raise ValueError("fitter is missing field 'scheme'")
+    scheme = d["scheme"]
+    if isinstance(scheme, str) and re.fullmatch(r"cubic|poly\d*", scheme):
+        return PolynomialFitter.from_dict(d)
+    if scheme == "bilinear":
+        return BilinearGridFitter.from_dict(d)
+    if scheme == "bicubic":
+        return BicubicGridFitter.from_dict(d)
+    raise ValueError(f"unknown fitting scheme {scheme!r}; known schemes: "
+                     f"{', '.join(sorted(SCHEMES))} (and 'polyN' for a degree-N polynomial)")

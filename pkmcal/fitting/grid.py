@@ -1,0 +1,355 @@
+"""Local interpolation over the measurement lattice (section 4 of the paper).
+
+The measured points lie on a square lattice ``origin + (i, j) * spacing``
+clipped to the circular workspace base. Both fitters build a rectangular node
+array covering the measured indices plus one node on every side, fill the nodes
+that were not measured by local quadratic extrapolation, and interpolate in the
+node array: bilinearly over the 4 neighbouring nodes, or with an interpolating
+bicubic spline.
+
+Filling the unmeasured nodes (outside the circle, or missing points):
+
+- a node within 2 nodes (bicubic: 3) of a measured node gets the value at that
+  node of a degree-2 least-squares fit to its 16 nearest measured nodes, so the
+  cells that straddle the edge of the circle interpolate smoothly (exactly, for
+  data that are a quadratic function of x and y);
+- a node farther out takes the inverse-distance mean of its 4 nearest measured
+  or already-filled nodes. Quadratic extrapolation that far would amplify the
+  measurement noise tens of times; those nodes only serve extrapolation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.interpolate import RectBivariateSpline
+from scipy.spatial import cKDTree
+
+from .base import Fitter, _format_points, as_points, check_fit_inputs, require_field
+
+__all__ = ["BilinearGridFitter", "BicubicGridFitter"]
+
+_LATTICE_TOL = 1e-6
+"""Allowed distance of a point from its lattice node, as a fraction of the spacing."""
+
+_FILL_NEIGHBOURS = 16
+_FAR_NEIGHBOURS = 4
+_MIN_NODES = 6
+"""Distinct measured nodes needed: the degree-2 fill has 6 coefficients."""
+
+
+def _infer_spacing(pts: np.ndarray) -> float:
+    diffs = []
+    for c in range(2):
+        u = np.sort(pts[:, c])
+        d = np.diff(u)
+        # Coordinates meant to be equal differ by rounding noise; a relative
+        # threshold on the extent separates that from real lattice steps.
+        tol = 1e-9 * max(float(u[-1] - u[0]), np.finfo(float).tiny)
+        diffs.append(d[d > tol])
+    diffs = np.concatenate(diffs)
+    if diffs.size == 0:
+        raise ValueError("cannot infer the lattice spacing: all points have the same coordinates; "
+                         "pass spacing= (and origin=) explicitly")
+    return float(diffs.min())
+
+
+class _GridFitter(Fitter):
+    """Shared lattice handling of the grid fitters."""
+
+    name = "grid"
+    _min_axis_nodes = 2
+    # Farthest distance [nodes] from the measured nodes filled by quadratic
+    # extrapolation. Every corner of a lattice cell that meets a disc whose
+    # lattice points were all measured is within 2 nodes of a measured node, so
+    # 2 covers every cell straddling the edge of a circular grid.
+    _fill_reach = 2.0
+
+    def __init__(self, spacing: float | None = None, origin=(0.0, 0.0)):
+        if spacing is not None and not (np.isfinite(spacing) and spacing > 0):
+            raise ValueError(f"spacing must be a positive number [mm] or None (infer from the data), got {spacing!r}")
+        o = np.asarray(origin, dtype=float)
+        if o.shape != (2,) or not np.isfinite(o).all():
+            raise ValueError(f"origin must be two finite numbers (x, y) [mm], got {origin!r}")
+        self.spacing = None if spacing is None else float(spacing)
+        self.origin = (float(o[0]), float(o[1]))
+        self.spacing_: float | None = None
+        self.index_origin_: tuple[int, int] | None = None
+        self.nodes_: np.ndarray | None = None
+        self.measured_: np.ndarray | None = None
+        self.result_: dict | None = None
+
+    def __repr__(self) -> str:
+        state = (f"fitted, {self.nodes_.shape[0]}x{self.nodes_.shape[1]} nodes at {self.spacing_} mm"
+                 if self.is_fitted else "not fitted")
+        return f"{type(self).__name__}(spacing={self.spacing}, origin={self.origin}) [{state}]"
+
+    @property
+    def is_fitted(self) -> bool:
+        return self.nodes_ is not None
+
+    @property
+    def node_x(self) -> np.ndarray:
+        """(ni,) x coordinates of the node columns (first axis of ``nodes_``) [mm]."""
+        self._check_fitted()
+        return self.origin[0] + (self.index_origin_[0] + np.arange(self.nodes_.shape[0])) * self.spacing_
+
+    @property
+    def node_y(self) -> np.ndarray:
+        """(nj,) y coordinates of the node rows (second axis of ``nodes_``) [mm]."""
+        self._check_fitted()
+        return self.origin[1] + (self.index_origin_[1] + np.arange(self.nodes_.shape[1])) * self.spacing_
+
+    def _lattice_indices(self, pts: np.ndarray, spacing: float, inferred: bool) -> np.ndarray:
+        f = (pts - np.asarray(self.origin)) / spacing
+        ij = np.rint(f)
+        bad = np.flatnonzero((np.abs(f - ij) > _LATTICE_TOL).any(axis=1))
+        if bad.size:
+            how = "inferred as the smallest positive coordinate difference" if inferred else "given"
+            raise ValueError(
+                f"{bad.size} point(s) are not on the lattice origin + (i, j) * spacing with spacing "
+                f"{spacing:.9g} mm ({how}) and origin {self.origin} mm: {_format_points(bad, pts)}; "
+                "pass spacing= and origin= matching the measurement grid")
+        return ij.astype(np.int64)
+
+    def fit(self, points, values) -> "_GridFitter":
+        """Build and fill the node array.
+
+        Parameters
+        ----------
+        points : (N, 2) array_like
+            x-y positions [mm] on the lattice ``origin + (i, j) * spacing``.
+            Several points at one node are averaged.
+        values : (N,) array_like
+            Deviation at each point [mm].
+
+        Returns
+        -------
+        self
+        """
+        what = f"{self.name} grid interpolation"
+        pts, vals = check_fit_inputs(points, values, _MIN_NODES, what)
+        inferred = self.spacing is None
+        spacing = _infer_spacing(pts) if inferred else self.spacing
+        ij = self._lattice_indices(pts, spacing, inferred)
+
+        lo = ij.min(axis=0) - 1
+        shape = ij.max(axis=0) - lo + 2
+        shape = np.maximum(shape, self._min_axis_nodes)
+        ni, nj = (int(s) for s in shape)
+        rel = ij - lo
+        flat = rel[:, 0] * nj + rel[:, 1]
+        counts = np.bincount(flat, minlength=ni * nj)
+        sums = np.bincount(flat, weights=vals, minlength=ni * nj)
+        measured = counts > 0
+        n_measured = int(measured.sum())
+        if n_measured < _MIN_NODES:
+            raise ValueError(f"too few points: {what} needs at least {_MIN_NODES} distinct lattice nodes "
+                             f"(for the degree-2 fill of unmeasured nodes), got {n_measured}")
+        nodes = np.zeros(ni * nj)
+        nodes[measured] = sums[measured] / counts[measured]
+        nodes[~measured] = self._fill(measured, nodes, ni, nj)
+        nodes = nodes.reshape(ni, nj)
+
+        self.spacing_ = float(spacing)
+        self.index_origin_ = (int(lo[0]), int(lo[1]))
+        self.nodes_ = nodes
+        self.measured_ = measured.reshape(ni, nj)
+        self._build()
+        resid = self.predict(pts) - vals
+        self.result_ = {
+            "rms_residual": float(np.sqrt(np.mean(resid ** 2))),
+            "max_residual": float(np.max(np.abs(resid))),
+            "n_points": int(pts.shape[0]),
+            "n_nodes": int(ni * nj),
+            "n_measured_nodes": n_measured,
+            "n_filled_nodes": int(ni * nj - n_measured),
+            "spacing": float(spacing),
+            "spacing_inferred": bool(inferred),
+        }
+        return self
+
+    def _fill(self, measured: np.ndarray, nodes: np.ndarray, ni: int, nj: int) -> np.ndarray:
+        """Values at the unmeasured nodes (flat order), see the class docstring."""
+        grid_i, grid_j = np.divmod(np.arange(ni * nj), nj)
+        known = np.column_stack([grid_i[measured], grid_j[measured]]).astype(float)
+        query = np.column_stack([grid_i[~measured], grid_j[~measured]]).astype(float)
+        out = np.empty(query.shape[0])
+        if query.shape[0] == 0:
+            return out
+        known_vals = nodes[measured]
+        k = min(_FILL_NEIGHBOURS, known.shape[0])
+        dist, nn = cKDTree(known).query(query, k=k)
+        near = dist[:, 0] <= self._fill_reach + 1e-9
+        # Local coordinates in node units centred on the node being filled: the
+        # fitted constant term is then the node value and the systems are well scaled.
+        nn_near = nn[near]
+        dx = known[nn_near, 0] - query[near, None, 0]
+        dy = known[nn_near, 1] - query[near, None, 1]
+        A = np.stack([np.ones_like(dx), dx, dy, dx * dx, dx * dy, dy * dy], axis=-1)
+        # Batched pseudo-inverse rather than normal equations: a neighbourhood
+        # that happens to be collinear must degrade gracefully, not raise.
+        out[near] = np.einsum("mk,mk->m", np.linalg.pinv(A)[:, 0, :], known_vals[nn_near])
+        if not near.all():
+            # A quadratic extrapolated further amplifies measurement noise by
+            # ~(distance / neighbourhood size)^2, and the bounding-rectangle
+            # corners of a circle lie ~0.4 radius out. These nodes only matter
+            # for extrapolation, so they continue the nearby values instead.
+            src = np.concatenate([known, query[near]])
+            src_vals = np.concatenate([known_vals, out[near]])
+            kf = min(_FAR_NEIGHBOURS, src.shape[0])
+            d, idx = cKDTree(src).query(query[~near], k=kf)
+            d, idx = d.reshape(-1, kf), idx.reshape(-1, kf)
+            w = 1.0 / d
+            out[~near] = np.einsum("mk,mk->m", w, src_vals[idx]) / w.sum(axis=1)
+        return out
+
+    def _build(self) -> None:
+        """Prepare evaluation after ``nodes_`` is set (fit or from_dict)."""
+
+    def _node_coords(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fractional node coordinates clamped to the node rectangle, and the finite-row mask."""
+        ok = np.isfinite(pts).all(axis=1)
+        p = pts[ok]
+        fi = (p[:, 0] - self.origin[0]) / self.spacing_ - self.index_origin_[0]
+        fj = (p[:, 1] - self.origin[1]) / self.spacing_ - self.index_origin_[1]
+        ni, nj = self.nodes_.shape
+        return np.clip(fi, 0, ni - 1), np.clip(fj, 0, nj - 1), ok
+
+    def predict(self, points) -> np.ndarray:
+        """Interpolate in the node array.
+
+        Parameters
+        ----------
+        points : (M, 2) array_like
+            x-y positions [mm]. Positions outside the node rectangle are clamped
+            to its edge; rows with non-finite coordinates give NaN.
+
+        Returns
+        -------
+        values : (M,) ndarray
+            Deviation [mm].
+        """
+        self._check_fitted()
+        pts = as_points(points)
+        fi, fj, ok = self._node_coords(pts)
+        out = np.full(pts.shape[0], np.nan)
+        out[ok] = self._interp(fi, fj)
+        return out
+
+    def _interp(self, fi: np.ndarray, fj: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def to_dict(self) -> dict:
+        d = {"scheme": self.name, "spacing": self.spacing, "origin": list(self.origin),
+             "fitted_spacing": None, "index_origin": None, "nodes": None, "measured": None, "result": None}
+        if self.is_fitted:
+            d["fitted_spacing"] = self.spacing_
+            d["index_origin"] = list(self.index_origin_)
+            d["nodes"] = self.nodes_.tolist()
+            d["measured"] = self.measured_.tolist()
+            d["result"] = dict(self.result_)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "_GridFitter":
+        where = f"{cls.name} grid fitter"
+        scheme = require_field(d, "scheme", where)
+        if scheme != cls.name:
+            raise ValueError(f"{where}: expected scheme {cls.name!r}, got {scheme!r}")
+        f = cls(spacing=d.get("spacing"), origin=d.get("origin", (0.0, 0.0)))
+        if d.get("nodes") is None:
+            return f
+        spacing = require_field(d, "fitted_spacing", where)
+        io = require_field(d, "index_origin", where)
+        try:
+            nodes = np.asarray(d["nodes"], dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: field 'nodes' must be a rectangular array of numbers: {exc}") from None
+        if nodes.ndim != 2 or min(nodes.shape) < cls._min_axis_nodes or not np.isfinite(nodes).all():
+            raise ValueError(f"{where}: field 'nodes' must be a finite 2-D array with at least "
+                             f"{cls._min_axis_nodes} nodes per axis, got shape {nodes.shape}")
+        if not (np.isfinite(spacing) and spacing > 0):
+            raise ValueError(f"{where}: field 'fitted_spacing' must be a positive number, got {spacing!r}")
+        if len(io) != 2 or any(int(v) != v for v in io):
+            raise ValueError(f"{where}: field 'index_origin' must be two integers, got {io!r}")
+        measured = d.get("measured")
+        measured = np.ones(nodes.shape, bool) if measured is None else np.asarray(measured, dtype=bool)
+        if measured.shape != nodes.shape:
+            raise ValueError(f"{where}: field 'measured' has shape {measured.shape} but 'nodes' has {nodes.shape}")
+        f.spacing_ = float(spacing)
+        f.index_origin_ = (int(io[0]), int(io[1]))
+        f.nodes_ = nodes
+        f.measured_ = measured
+        f.result_ = dict(d.get("result") or {})
+        f._build()
+        return f
+
+
+class BilinearGridFitter(_GridFitter):
+    """Bilinear interpolation over the 4 neighbouring lattice nodes.
+
+    Reproduces any function a + b x + c y + d x y exactly, including in the
+    cells that straddle the edge of the measured region (the quadratic fill
+    extrapolates such functions exactly).
+
+    Parameters
+    ----------
+    spacing : float or None
+        Lattice spacing [mm]; None infers it as the smallest positive
+        coordinate difference in the data.
+    origin : (2,) floats
+        A lattice node (x, y) [mm].
+
+    Attributes
+    ----------
+    nodes_ : (ni, nj) ndarray
+        Node values [mm]; ``nodes_[a, b]`` sits at ``(node_x[a], node_y[b])``.
+    measured_ : (ni, nj) ndarray of bool
+        Whether each node was measured (False: filled by extrapolation).
+    spacing_ : float
+        Spacing used by the fit [mm].
+    index_origin_ : (int, int)
+        Lattice index (i, j) of ``nodes_[0, 0]``.
+    result_ : dict
+        ``rms_residual``, ``max_residual`` [mm] at the data points (non-zero only
+        where repeated points at one node disagree), node counts, spacing.
+    """
+
+    name = "bilinear"
+
+    def _interp(self, fi: np.ndarray, fj: np.ndarray) -> np.ndarray:
+        n = self.nodes_
+        i = np.minimum(fi.astype(np.int64), n.shape[0] - 2)
+        j = np.minimum(fj.astype(np.int64), n.shape[1] - 2)
+        t = fi - i
+        u = fj - j
+        return ((1 - t) * ((1 - u) * n[i, j] + u * n[i, j + 1])
+                + t * ((1 - u) * n[i + 1, j] + u * n[i + 1, j + 1]))
+
+
+class BicubicGridFitter(_GridFitter):
+    """Interpolating bicubic spline through the lattice nodes.
+
+    Uses :class:`scipy.interpolate.RectBivariateSpline` (kx = ky = 3, s = 0)
+    on the filled node array. Parameters and attributes as
+    :class:`BilinearGridFitter`; the node array has at least 4 nodes per axis.
+    Exact at the measured nodes; between them it is smoother than bilinear
+    interpolation but, being a global spline, not exact for bilinear functions.
+    """
+
+    name = "bicubic"
+    _min_axis_nodes = 4
+    # The spline is not local, so the slope break where the quadratic fill
+    # ends leaks into the circle: for a 0.3 mm linear trend over a 127 mm
+    # radius it cost ~1e-3 mm inside with the break 2 nodes out, ~1e-4 mm at 3.
+    _fill_reach = 3.0
+
+    def _build(self) -> None:
+        ni, nj = self.nodes_.shape
+        # The spline is built in node units so that it does not depend on origin
+        # or spacing and matches the clamped fractional coordinates directly.
+        self._spline = RectBivariateSpline(np.arange(ni, dtype=float), np.arange(nj, dtype=float),
+                                           self.nodes_, kx=3, ky=3, s=0)
+
+    def _interp(self, fi: np.ndarray, fj: np.ndarray) -> np.ndarray:
+        return self._spline.ev(fi, fj)

@@ -1,0 +1,836 @@
+"""Publication figures of measured deviations (the paper's Figures 6 and 7).
+
+For every grid point of the circular workspace base the paper plots the
+deviation of each direction (eq. 7: compensated command minus desired
+position, ``Δx^d``, ``Δy^d``, ``Δz^d``).  Instead of point-like data the
+results are "presented with linear interpolation for better visibility", i.e.
+as a piecewise-linear surface on a triangulation of the grid points.  Figure 6
+shows the measurements before calibration together with the fitted
+interpolation functions in gray (shifted, ``f_c(r) - r``, so they are simply
+the fitted deviations); Figure 7 shows the deviations after calibration,
+``Δr̂^d``.
+
+All functions here draw onto a given :class:`~matplotlib.axes.Axes` or return
+a :class:`matplotlib.figure.Figure` built without :mod:`matplotlib.pyplot`, so
+they work with any backend (Agg, headless, notebooks) and never touch global
+state, print, or show windows.  :func:`save_figure` writes byte-for-byte
+reproducible PDF and PNG files.
+
+Examples
+--------
+>>> import numpy as np
+>>> from pkmcal.plots import figure_6, save_figure
+>>> g = np.arange(-120.0, 121.0, 10.0)
+>>> xy = np.array([(x, y) for y in g for x in g if x * x + y * y <= 127.49 ** 2])
+>>> dev = {"z": 0.01 * xy[:, 0] + 1e-4 * xy[:, 0] * xy[:, 1]}
+>>> fig = figure_6(xy, dev, {"z": 0.01 * xy[:, 0]})
+>>> len([ax for ax in fig.axes if ax.get_label().startswith("panel:")])
+2
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pathlib
+import secrets
+from collections.abc import Mapping
+from typing import Any
+
+import matplotlib as mpl
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
+from matplotlib.tri import Triangulation
+
+__all__ = [
+    "PUBLICATION_RC",
+    "DIRECTIONS",
+    "publication_style",
+    "save_figure",
+    "plot_deviation_map",
+    "plot_deviation_surface",
+    "plot_fitted_surface",
+    "plot_histogram",
+    "figure_deviation",
+    "figure_6",
+    "figure_7",
+]
+
+DIRECTIONS = ("x", "y", "z")
+"""Directions in panel order."""
+
+_HASHSALT = "pkmcal"
+_CREATOR = "pkmcal"
+
+PUBLICATION_RC: dict[str, Any] = {
+    # fonts: the sans font matplotlib ships, 8-9 pt
+    "font.family": "sans-serif",
+    "font.sans-serif": ["DejaVu Sans"],
+    "mathtext.fontset": "dejavusans",
+    "font.size": 8.0,
+    "axes.titlesize": 9.0,
+    "axes.labelsize": 8.0,
+    "xtick.labelsize": 8.0,
+    "ytick.labelsize": 8.0,
+    "legend.fontsize": 8.0,
+    "figure.titlesize": 9.0,
+    "figure.titleweight": "bold",
+    # thin lines
+    "axes.linewidth": 0.6,
+    "lines.linewidth": 1.0,
+    "patch.linewidth": 0.6,
+    "xtick.major.width": 0.6,
+    "ytick.major.width": 0.6,
+    "xtick.minor.width": 0.4,
+    "ytick.minor.width": 0.4,
+    "xtick.major.size": 2.5,
+    "ytick.major.size": 2.5,
+    "xtick.minor.size": 1.5,
+    "ytick.minor.size": 1.5,
+    "xtick.direction": "out",
+    "ytick.direction": "out",
+    "axes.grid": False,
+    "axes.titlepad": 4.0,
+    "axes.labelpad": 2.0,
+    "legend.frameon": False,
+    # output: embedded TrueType fonts, reproducible SVG ids, 300 dpi, tight bbox
+    "pdf.fonttype": 42,
+    "ps.fonttype": 42,
+    "svg.fonttype": "path",
+    "svg.hashsalt": _HASHSALT,
+    "savefig.dpi": 300,
+    "savefig.bbox": "tight",
+    "savefig.pad_inches": 0.02,
+    "savefig.format": "pdf",
+}
+"""rcParams applied by :func:`publication_style`."""
+
+
+def publication_style(**overrides: Any) -> contextlib.AbstractContextManager:
+    """Context manager with the publication style (:data:`PUBLICATION_RC`).
+
+    Build figures inside the ``with`` block: matplotlib reads most style
+    parameters (fonts, line widths) when an artist is created, not when the
+    figure is saved.
+
+    Parameters
+    ----------
+    **overrides
+        Extra rcParams that take precedence over :data:`PUBLICATION_RC`; use
+        dotted names through a dict, e.g. ``publication_style(**{"font.size": 7})``.
+
+    Returns
+    -------
+    contextlib.AbstractContextManager
+        A :func:`matplotlib.rc_context`; usable as a ``with`` statement or as a
+        decorator.  Global rcParams are restored on exit.
+
+    Examples
+    --------
+    >>> from matplotlib.figure import Figure
+    >>> with publication_style():
+    ...     fig = Figure(figsize=(3.3, 2.5))
+    ...     ax = fig.add_subplot()
+    """
+    return mpl.rc_context({**PUBLICATION_RC, **overrides})
+
+
+# ----------------------------------------------------------------------------
+# saving
+# ----------------------------------------------------------------------------
+
+_KNOWN_SUFFIXES = {".pdf", ".png", ".svg", ".eps", ".ps"}
+
+
+def _metadata(fmt: str) -> dict[str, Any] | None:
+    """Metadata without timestamps or version strings, per format."""
+    if fmt == "pdf":
+        return {"Creator": _CREATOR, "Producer": _CREATOR,
+                "CreationDate": None, "ModDate": None}
+    if fmt == "png":
+        return {"Software": _CREATOR}
+    if fmt == "svg":
+        return {"Creator": _CREATOR, "Date": None}
+    if fmt in ("ps", "eps"):
+        return {"Creator": _CREATOR}
+    return None
+
+
+def _atomic_savefig(fig: Figure, path: pathlib.Path, fmt: str, **kwargs: Any) -> None:
+    """Render ``fig`` to a temporary file next to ``path``, then rename it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    for _ in range(100):
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+        try:
+            fd = os.open(tmp, flags, 0o666)  # mode honours the umask
+        except FileExistsError:  # pragma: no cover - 48 random bits
+            continue
+        break
+    else:  # pragma: no cover
+        raise FileExistsError(f"could not create a temporary file next to {path}")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format=fmt, **kwargs)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def save_figure(fig: Figure, path_stem: str | os.PathLike, *,
+                formats: tuple[str, ...] = ("pdf", "png"), dpi: float = 300,
+                bbox_inches: str | None = "tight", pad_inches: float = 0.02,
+                transparent: bool = False) -> list[pathlib.Path]:
+    """Write ``fig`` as ``<stem>.pdf`` and ``<stem>.png``, reproducibly.
+
+    The PDF is vector with its fonts embedded as TrueType (``pdf.fonttype``
+    42); the PNG is rendered at ``dpi`` (300 by default) and records that
+    resolution.  Timestamps and the matplotlib version are stripped from the
+    metadata and the SVG hash salt is fixed, so saving the same figure again
+    (or an identically built one, with the same matplotlib and fonts) gives the
+    same bytes.  Each file is first written to a temporary file in the target
+    folder and then renamed over the target, so a failure never leaves a
+    partial file; missing parent folders are created.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        Figure to save (need not be created through pyplot).
+    path_stem : str or os.PathLike
+        Output path without suffix, e.g. ``"out/figure_6"``.  A known figure
+        suffix (``.pdf``, ``.png``, ``.svg``, ``.eps``, ``.ps``) is stripped;
+        any other dot in the name is kept (``"fig.v2"`` -> ``fig.v2.pdf``).
+    formats : tuple of str, optional
+        Formats to write, in order.  Default ``("pdf", "png")``.
+    dpi : float, optional
+        Resolution of raster output (and of rasterised artists in the PDF)
+        [dots per inch].  Default 300.
+    bbox_inches : str or None, optional
+        ``"tight"`` (default) crops to the drawn artists; ``None`` keeps the
+        figure size.
+    pad_inches : float, optional
+        Padding around a tight bounding box [in].
+    transparent : bool, optional
+        Transparent background.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The written files, in the order of ``formats``.
+
+    Raises
+    ------
+    ValueError
+        If ``formats`` is empty or holds a format the canvas cannot write.
+    """
+    if not formats:
+        raise ValueError("save_figure needs at least one format, e.g. formats=('pdf', 'png')")
+    supported = fig.canvas.get_supported_filetypes()
+    fmts = [str(f).lower().lstrip(".") for f in formats]
+    bad = [f for f in fmts if f not in supported]
+    if bad:
+        raise ValueError(f"unsupported figure format(s) {bad}; choose from {sorted(supported)}")
+    stem = pathlib.Path(path_stem)
+    if stem.suffix.lower() in _KNOWN_SUFFIXES:
+        stem = stem.with_suffix("")
+    if not stem.name:
+        raise ValueError(f"path_stem {os.fspath(path_stem)!r} has no file name")
+    written: list[pathlib.Path] = []
+    # Only settings that affect the bytes at save time; the style of the
+    # artists was fixed when they were created.
+    rc = {"svg.hashsalt": _HASHSALT, "pdf.fonttype": 42, "ps.fonttype": 42,
+          "pdf.compression": 6}
+    with mpl.rc_context(rc), _frozen_layout(fig):
+        for fmt in fmts:
+            path = stem.with_name(f"{stem.name}.{fmt}")
+            _atomic_savefig(fig, path, fmt, dpi=dpi, metadata=_metadata(fmt),
+                            bbox_inches=bbox_inches, pad_inches=pad_inches,
+                            transparent=transparent)
+            written.append(path)
+    return written
+
+
+def _axes_positions(fig: Figure) -> np.ndarray:
+    """Original positions of all axes (also in subfigures), (n_axes, 4) figure fractions."""
+    pos = [ax.get_position(original=True).bounds for ax in fig.findobj(mpl.axes.Axes)]
+    return np.asarray(pos, dtype=float).reshape(-1, 4)
+
+
+_LAYOUT_DECIMALS = 9  # figure-fraction rounding of a settled layout (~1e-6 px at 300 dpi)
+
+
+@contextlib.contextmanager
+def _frozen_layout(fig: Figure, max_iter: int = 20, tol: float = 1e-12):
+    """Settle the figure's layout engine, snap the axes to it, and switch it off.
+
+    Constrained layout is iterative: every draw moves the axes a little
+    towards its solution (and near the solution it wanders at the level of
+    floating-point round-off), so two ``savefig`` calls of the same figure
+    would place the axes differently in the last digits and give different
+    bytes.  Here the figure is drawn (without rendering) until the axes stop
+    moving, their positions are rounded to ``_LAYOUT_DECIMALS`` decimals of
+    the figure size, and the layout engine is switched off while saving, so
+    the output no longer depends on how often the figure was drawn before.
+    The engine is restored on exit (the rounded positions stay).
+    """
+    engine = fig.get_layout_engine()
+    if engine is not None and type(engine).__name__ != "PlaceHolderLayoutEngine":
+        before = _axes_positions(fig)
+        for _ in range(max_iter):
+            fig.draw_without_rendering()
+            after = _axes_positions(fig)
+            settled = after.shape == before.shape and np.all(np.abs(after - before) <= tol)
+            before = after
+            if settled:
+                break
+        fig.set_layout_engine("none")
+    else:
+        engine = None
+    # Snap every axes to a rounded position (also without a layout engine:
+    # tight-bbox saving sets and restores positions, which may leave
+    # round-off behind).
+    for ax in fig.findobj(mpl.axes.Axes):
+        in_layout = ax.get_in_layout()
+        bounds = np.round(np.asarray(ax.get_position(original=True).bounds), _LAYOUT_DECIMALS)
+        ax.set_position(bounds.tolist(), which="both")
+        ax.set_in_layout(in_layout)  # set_position() takes the axes out of layout
+    try:
+        yield
+    finally:
+        if engine is not None:
+            fig.set_layout_engine(engine)
+
+
+# ----------------------------------------------------------------------------
+# data preparation
+# ----------------------------------------------------------------------------
+
+def _clean(points_xy: Any, values: Any, name: str = "values") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validate shapes and drop non-finite rows.
+
+    Returns ``(xy_kept, values_kept, keep_mask)``.
+    """
+    xy = np.asarray(points_xy, dtype=float)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise ValueError(f"points_xy must have shape (N, 2) [mm], got {xy.shape}")
+    v = np.asarray(values, dtype=float)
+    if v.ndim != 1 or v.shape[0] != xy.shape[0]:
+        raise ValueError(f"{name} must have shape (N,) = ({xy.shape[0]},) to match points_xy, got {v.shape}")
+    keep = np.isfinite(v) & np.all(np.isfinite(xy), axis=1)
+    return xy[keep], v[keep], keep
+
+
+def _triangulate(xy: np.ndarray, *, max_edge: float | None = None, what: str = "values") -> Triangulation:
+    """Delaunay triangulation of the finite points, with a clear error if impossible."""
+    n = xy.shape[0]
+    if n < 3:
+        raise ValueError(f"need at least 3 points with finite {what} to interpolate a deviation map, "
+                         f"got {n} (NaN values are dropped)")
+    try:
+        tri = Triangulation(xy[:, 0], xy[:, 1])
+    except (RuntimeError, ValueError) as exc:  # qhull: collinear / degenerate input
+        raise ValueError(f"cannot triangulate the {n} points with finite {what}: they are collinear or "
+                         f"degenerate ({exc})") from None
+    if tri.triangles.shape[0] == 0:
+        raise ValueError(f"cannot triangulate the {n} points with finite {what}: they are collinear")
+    if max_edge is not None:
+        if not (np.isfinite(max_edge) and max_edge > 0):
+            raise ValueError(f"max_edge must be a positive length [mm], got {max_edge!r}")
+        t = tri.triangles
+        p = xy[t]  # (T, 3, 2)
+        edges = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).max(axis=1)
+        mask = edges > max_edge
+        if mask.all():
+            raise ValueError(f"max_edge={max_edge} mm masks every triangle; use a larger value")
+        tri.set_mask(mask)
+    return tri
+
+
+def _symmetric_limit(values: np.ndarray, vmax: float | None) -> float:
+    """Half-width of colour limits symmetric about 0."""
+    if vmax is None:
+        vmax = float(np.max(np.abs(values))) if values.size else 0.0
+    else:
+        vmax = abs(float(vmax))
+    if not np.isfinite(vmax):
+        raise ValueError(f"vmax must be finite, got {vmax!r}")
+    return vmax if vmax > 0 else 1e-3
+
+
+def _workspace_circle(xy: np.ndarray, center: Any, radius: float | None) -> tuple[tuple[float, float], float]:
+    if center is None:
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        c = (float(lo[0] + hi[0]) / 2, float(lo[1] + hi[1]) / 2)
+    else:
+        c = (float(center[0]), float(center[1]))
+    if radius is None:
+        r = float(np.max(np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1])))
+    else:
+        r = float(radius)
+        if not (np.isfinite(r) and r > 0):
+            raise ValueError(f"radius must be a positive length [mm], got {radius!r}")
+    return c, r
+
+
+def _direction_title(d: str, *, calibrated: bool, unit: str) -> str:
+    sym = rf"\hat {d}" if calibrated else d
+    return rf"$\Delta {sym}^d$ [{unit}]"
+
+
+# ----------------------------------------------------------------------------
+# panels
+# ----------------------------------------------------------------------------
+
+def plot_deviation_map(ax, points_xy, values, *, title: str | None = None, cmap: str = "RdBu_r",
+                       vmax: float | None = None, colorbar: bool = True, unit: str = "mm",
+                       center=None, radius: float | None = None, max_edge: float | None = None,
+                       shading: str = "gouraud"):
+    """Deviation over the workspace base as a linearly interpolated colour map.
+
+    The finite samples are Delaunay-triangulated and drawn with
+    :meth:`~matplotlib.axes.Axes.tripcolor` (Gouraud shading = linear
+    interpolation inside each triangle), with colour limits symmetric about 0,
+    equal aspect and the outline of the circular workspace.
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+        2-D axes to draw on.
+    points_xy : (N, 2) array_like
+        Grid point positions (x, y) [mm].
+    values : (N,) array_like
+        Deviation at each point, e.g. ``Δz^d`` [mm].  NaN values (and points
+        with non-finite coordinates) are dropped.
+    title : str, optional
+        Axes title (mathtext allowed, e.g. ``r"$\\Delta z^d$ [mm]"``).
+    cmap : str or matplotlib.colors.Colormap, optional
+        Diverging colour map; default ``"RdBu_r"``.
+    vmax : float, optional
+        Colour limits are ``(-vmax, vmax)`` [unit]; default the largest
+        absolute finite value (``1e-3`` if all values are zero).
+    colorbar : bool, optional
+        Add a colour bar labelled ``[unit]`` next to ``ax``.
+    unit : str, optional
+        Unit of ``values`` for the colour bar label; default ``"mm"``.
+    center : (2,) array_like, optional
+        Centre of the workspace outline [mm]; default the centre of the
+        points' bounding box.
+    radius : float, optional
+        Radius of the workspace outline [mm]; default the largest distance of
+        a point from ``center``.
+    max_edge : float, optional
+        Mask triangles with an edge longer than this [mm], so holes left by
+        dropped (NaN) points are not bridged.  Default: no masking.
+    shading : {"gouraud", "flat"}, optional
+        ``"gouraud"`` (default) interpolates linearly between points.
+
+    Returns
+    -------
+    matplotlib.collections.Collection
+        The mappable (for a shared colour bar, ``.norm``, ``.get_clim()``).
+
+    Raises
+    ------
+    ValueError
+        On bad shapes, or fewer than 3 finite (or only collinear) points.
+    """
+    xy, v, _ = _clean(points_xy, values)
+    tri = _triangulate(xy, max_edge=max_edge)
+    lim = _symmetric_limit(v, vmax)
+    mappable = ax.tripcolor(tri, v, shading=shading, cmap=cmap, vmin=-lim, vmax=lim,
+                            rasterized=False)
+    (cx, cy), r = _workspace_circle(xy, center, radius)
+    lw = mpl.rcParams["axes.linewidth"]
+    ax.add_patch(Circle((cx, cy), r, fill=False, edgecolor="0.25", linewidth=lw, zorder=3))
+    pad = 0.04 * r
+    ax.set_xlim(cx - r - pad, cx + r + pad)
+    ax.set_ylim(cy - r - pad, cy + r + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    if title is not None:
+        ax.set_title(title)
+    if colorbar:
+        cb = ax.figure.colorbar(mappable, ax=ax, shrink=1.0, pad=0.03, aspect=22)
+        cb.set_label(f"[{unit}]")
+        cb.outline.set_linewidth(lw)
+        cb.ax.tick_params(width=lw)
+    return mappable
+
+
+def _check_3d(ax3d) -> None:
+    if not hasattr(ax3d, "plot_trisurf"):
+        raise TypeError("ax3d must be a 3-D axes, e.g. fig.add_subplot(projection='3d')")
+
+
+def _style_3d(ax3d, *, title: str | None, zlabel: str | None) -> None:
+    ax3d.set_xlabel("x [mm]", labelpad=-6)
+    ax3d.set_ylabel("y [mm]", labelpad=-6)
+    if zlabel is not None:
+        ax3d.set_zlabel(zlabel, labelpad=-2)
+    ax3d.tick_params(axis="both", which="major", pad=-2)
+    ax3d.tick_params(axis="z", which="major", pad=0)
+    ax3d.zaxis.set_major_locator(mpl.ticker.MaxNLocator(4))
+    ax3d.xaxis.set_major_locator(mpl.ticker.MaxNLocator(3))
+    ax3d.yaxis.set_major_locator(mpl.ticker.MaxNLocator(3))
+    for axis in (ax3d.xaxis, ax3d.yaxis, ax3d.zaxis):
+        axis.pane.set_facecolor((1, 1, 1, 0))
+        axis.pane.set_edgecolor("0.6")
+        axis._axinfo["grid"]["linewidth"] = 0.3
+        axis._axinfo["grid"]["color"] = (0.85, 0.85, 0.85, 1.0)
+    ax3d.view_init(elev=25, azim=-60)
+    if title is not None:
+        ax3d.set_title(title)
+
+
+def plot_deviation_surface(ax3d, points_xy, values, *, fitted=None, title: str | None = None,
+                           zlabel: str | None = r"$\Delta z^d$ [mm]", cmap: str = "RdBu_r",
+                           vmax: float | None = None, max_edge: float | None = None,
+                           fit_color: str = "0.55", fit_alpha: float = 0.45):
+    """Deviation as a linearly interpolated 3-D surface, optionally with the fit in gray.
+
+    Parameters
+    ----------
+    ax3d : mpl_toolkits.mplot3d.axes3d.Axes3D
+        3-D axes (``fig.add_subplot(projection="3d")``).
+    points_xy : (N, 2) array_like
+        Grid point positions (x, y) [mm].
+    values : (N,) array_like
+        Measured deviation at each point [mm]; NaN values are dropped.
+    fitted : (N,) array_like, optional
+        Fitted interpolation function at the same points, shifted as
+        ``f_c(r) - r`` (i.e. the fitted deviation) [mm]; drawn as a gray,
+        semi-transparent surface over the data as in the paper's Figure 6.
+        NaN values are dropped.
+    title : str, optional
+        Axes title.
+    zlabel : str, optional
+        z-axis label; default ``r"$\\Delta z^d$ [mm]"``.  ``None`` for none.
+    cmap : str or matplotlib.colors.Colormap, optional
+        Colour map of the data surface, limits symmetric about 0.
+    vmax : float, optional
+        Colour limits ``(-vmax, vmax)`` [mm]; default the largest absolute value.
+    max_edge : float, optional
+        Mask triangles with an edge longer than this [mm].
+    fit_color, fit_alpha : optional
+        Colour and opacity of the fitted surface.
+
+    Returns
+    -------
+    mpl_toolkits.mplot3d.art3d.Poly3DCollection
+        The colour-mapped data surface (a mappable for a colour bar).
+
+    Raises
+    ------
+    TypeError
+        If ``ax3d`` is not a 3-D axes.
+    ValueError
+        On bad shapes, or fewer than 3 finite (or only collinear) points.
+    """
+    _check_3d(ax3d)
+    xy, v, _ = _clean(points_xy, values)
+    tri = _triangulate(xy, max_edge=max_edge)
+    lim = _symmetric_limit(v, vmax)
+    surf = ax3d.plot_trisurf(tri, v, cmap=cmap, vmin=-lim, vmax=lim, linewidth=0,
+                             antialiased=False, shade=False)
+    zs = [v]
+    if fitted is not None:
+        fxy, fv, _ = _clean(points_xy, fitted, name="fitted")
+        ftri = _triangulate(fxy, max_edge=max_edge, what="fitted values")
+        ax3d.plot_trisurf(ftri, fv, color=fit_color, alpha=fit_alpha, linewidth=0,
+                          antialiased=False, shade=True)
+        zs.append(fv)
+    _set_zlim(ax3d, np.concatenate(zs))
+    _style_3d(ax3d, title=title, zlabel=zlabel)
+    return surf
+
+
+def plot_fitted_surface(ax3d, points_xy, fitted, *, title: str | None = None,
+                        zlabel: str | None = r"$\Delta z^d$ [mm]", zlim=None,
+                        max_edge: float | None = None, color: str = "0.6", alpha: float = 1.0):
+    """Fitted interpolation function alone, as a gray surface (Figure 6, gray panels).
+
+    Parameters
+    ----------
+    ax3d : mpl_toolkits.mplot3d.axes3d.Axes3D
+        3-D axes.
+    points_xy : (N, 2) array_like
+        Grid point positions (x, y) [mm].
+    fitted : (N,) array_like
+        Fitted deviation ``f_c(r) - r`` at each point [mm]; NaN dropped.
+    title, zlabel : str, optional
+        Axes title and z label.
+    zlim : (2,) floats, optional
+        z limits [mm], e.g. those of the data panel beside it.
+    max_edge : float, optional
+        Mask triangles with an edge longer than this [mm].
+    color, alpha : optional
+        Surface colour and opacity.
+
+    Returns
+    -------
+    mpl_toolkits.mplot3d.art3d.Poly3DCollection
+        The surface.
+    """
+    _check_3d(ax3d)
+    xy, v, _ = _clean(points_xy, fitted, name="fitted")
+    tri = _triangulate(xy, max_edge=max_edge, what="fitted values")
+    surf = ax3d.plot_trisurf(tri, v, color=color, alpha=alpha, linewidth=0,
+                             antialiased=False, shade=True)
+    if zlim is None:
+        _set_zlim(ax3d, v)
+    else:
+        ax3d.set_zlim(*zlim)
+    _style_3d(ax3d, title=title, zlabel=zlabel)
+    return surf
+
+
+def _set_zlim(ax3d, z: np.ndarray) -> None:
+    lo, hi = float(np.min(z)), float(np.max(z))
+    span = hi - lo
+    pad = 0.05 * span if span > 0 else max(abs(hi), 1e-3) * 0.5
+    ax3d.set_zlim(lo - pad, hi + pad)
+
+
+def plot_histogram(ax, values_by_label: Mapping[str, Any], *, unit: str = "mm", bins: int = 40,
+                   logx: bool = False, density: bool = False, colors=None):
+    """Histograms of absolute deviations, one outline per label.
+
+    For comparing calibration schemes (or directions) after calibration.
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+        Axes to draw on.
+    values_by_label : mapping of str to (N,) array_like
+        Deviations [unit] per label (legend entry); the absolute value is
+        histogrammed, NaN dropped.  Arrays may differ in length.
+    unit : str, optional
+        Unit for the x label; default ``"mm"``.
+    bins : int, optional
+        Number of bins, shared by all labels.
+    logx : bool, optional
+        Logarithmic x axis with logarithmically spaced bins (zeros, which
+        cannot be shown, are left out of the histogram).
+    density : bool, optional
+        Normalise each histogram to unit area instead of counts.
+    colors : sequence of colours, optional
+        One per label; default the property cycle.
+
+    Returns
+    -------
+    numpy.ndarray
+        The shared bin edges [unit], shape ``(bins + 1,)``.
+
+    Raises
+    ------
+    ValueError
+        If no label has a finite value (a positive one with ``logx``).
+    """
+    if not values_by_label:
+        raise ValueError("values_by_label is empty")
+    data = {}
+    for label, vals in values_by_label.items():
+        a = np.abs(np.asarray(vals, dtype=float).ravel())
+        a = a[np.isfinite(a)]
+        if logx:
+            a = a[a > 0]
+        data[str(label)] = a
+    allv = np.concatenate(list(data.values()))
+    if allv.size == 0:
+        raise ValueError("no finite" + (" positive" if logx else "") + " deviations to histogram")
+    lo, hi = float(allv.min()), float(allv.max())
+    if logx:
+        if hi <= lo:
+            lo, hi = lo / 2, hi * 2
+        edges = np.geomspace(lo, hi, int(bins) + 1)
+        ax.set_xscale("log")
+    else:
+        if hi <= 0:
+            hi = 1e-3
+        edges = np.linspace(0.0, hi, int(bins) + 1)
+    for i, (label, a) in enumerate(data.items()):
+        kw = {} if colors is None else {"color": colors[i]}
+        ax.hist(a, bins=edges, histtype="step", density=density, label=f"{label} (n={a.size})",
+                linewidth=mpl.rcParams["lines.linewidth"], **kw)
+    ax.set_xlabel(f"absolute deviation [{unit}]")
+    ax.set_ylabel("density [1/" + unit + "]" if density else "count")
+    ax.legend()
+    return edges
+
+
+# ----------------------------------------------------------------------------
+# figures
+# ----------------------------------------------------------------------------
+
+def _ordered(values_by_direction: Mapping[str, Any], what: str) -> list[str]:
+    keys = [str(k) for k in values_by_direction]
+    bad = [k for k in keys if k not in DIRECTIONS]
+    if bad:
+        raise ValueError(f"{what} keys must be among {DIRECTIONS}, got {bad}")
+    return [d for d in DIRECTIONS if d in keys]
+
+
+def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
+                     fitted_by_direction: Mapping[str, Any] | None = None, title: str | None = None,
+                     kind: str = "map", calibrated: bool = False, unit: str = "mm",
+                     radius: float | None = None, center=None, max_edge: float | None = None,
+                     panel_size: tuple[float, float] | None = None, style: bool = True) -> Figure:
+    """One panel per direction of the measured deviations, optionally with fits.
+
+    The top row holds one panel per direction given, in x, y, z order.  If
+    fitted values are given, a second row holds per fitted direction the fit
+    residual ``Δ^d - (f_c(r) - r)`` as a map (``kind="map"``) or the fitted
+    function as a gray surface beside the data (``kind="surface"``, same z
+    limits as the data panel above it).
+
+    Parameters
+    ----------
+    points_xy : (N, 2) array_like
+        Grid point positions (x, y) [mm], shared by all directions.
+    values_by_direction : mapping of {"x", "y", "z"} to (N,) array_like
+        Deviations ``Δx^d``, ``Δy^d``, ``Δz^d`` [unit]; NaN values are dropped
+        per direction.
+    fitted_by_direction : mapping of {"x", "y", "z"} to (N,) array_like, optional
+        Fitted deviations ``f_c(r) - r`` [unit]; keys must also be in
+        ``values_by_direction``.
+    title : str, optional
+        Figure suptitle.
+    kind : {"map", "surface"}, optional
+        2-D colour maps (default) or 3-D surfaces.
+    calibrated : bool, optional
+        Title panels as after calibration, ``Δx̂^d`` (hatted), instead of ``Δx^d``.
+    unit : str, optional
+        Unit of the values; default ``"mm"``.
+    radius, center : optional
+        Workspace circle outline for maps [mm]; see :func:`plot_deviation_map`.
+    max_edge : float, optional
+        Mask triangles with an edge longer than this [mm].
+    panel_size : (2,) floats, optional
+        Width and height of one panel [in]; default (2.45, 2.25) for maps and
+        (2.45, 2.3) for surfaces.
+    style : bool, optional
+        Build the figure inside :func:`publication_style` (default True).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        A pyplot-free figure.  Panel axes are labelled ``"panel:<d>"`` (data)
+        and ``"panel:<d>:fit"`` (residual / fitted surface), see
+        ``ax.get_label()``; maps also have one colour-bar axes each.
+
+    Raises
+    ------
+    ValueError
+        On an unknown ``kind`` or direction, a fitted direction without data,
+        no directions, or a direction with fewer than 3 finite points.
+    """
+    if kind not in ("map", "surface"):
+        raise ValueError(f"kind must be 'map' or 'surface', got {kind!r}")
+    if not values_by_direction:
+        raise ValueError("values_by_direction is empty; give at least one of 'x', 'y', 'z'")
+    dirs = _ordered(values_by_direction, "values_by_direction")
+    fitted = dict(fitted_by_direction or {})
+    fdirs = _ordered(fitted, "fitted_by_direction")
+    missing = [d for d in fdirs if d not in dirs]
+    if missing:
+        raise ValueError(f"fitted_by_direction has directions without measured values: {missing}")
+    xy = np.asarray(points_xy, dtype=float)
+    vals = {d: values_by_direction[d] for d in dirs}
+    ncols, nrows = len(dirs), 2 if fdirs else 1
+    if panel_size is None:
+        panel_size = (2.45, 2.25) if kind == "map" else (2.45, 2.3)
+    height = panel_size[1] * nrows + (0.3 if title else 0.0)
+    ctx = publication_style() if style else contextlib.nullcontext()
+    with ctx:
+        # "compressed" packs fixed-aspect map panels and sizes their colour bars
+        fig = Figure(figsize=(panel_size[0] * ncols, height),
+                     layout="compressed" if kind == "map" else "constrained")
+        sub = {"projection": "3d"} if kind == "surface" else {}
+        for j, d in enumerate(dirs):
+            ax = fig.add_subplot(nrows, ncols, j + 1, label=f"panel:{d}", **sub)
+            ttl = _direction_title(d, calibrated=calibrated, unit=unit)
+            if kind == "map":
+                plot_deviation_map(ax, xy, vals[d], title=ttl, unit=unit, radius=radius,
+                                   center=center, max_edge=max_edge)
+            else:
+                surf = plot_deviation_surface(ax, xy, vals[d], title=ttl, zlabel=None,
+                                              max_edge=max_edge)
+                cb = fig.colorbar(surf, ax=ax, shrink=0.55, pad=0.1, aspect=18)
+                cb.set_label(f"[{unit}]")
+                cb.outline.set_linewidth(mpl.rcParams["axes.linewidth"])
+            if d not in fdirs:
+                continue
+            fax = fig.add_subplot(nrows, ncols, ncols + j + 1, label=f"panel:{d}:fit", **sub)
+            if kind == "map":
+                _, v, keep = _clean(xy, vals[d])
+                f = np.asarray(fitted[d], dtype=float)
+                if f.shape != (xy.shape[0],):
+                    raise ValueError(f"fitted_by_direction[{d!r}] must have shape ({xy.shape[0]},), "
+                                     f"got {f.shape}")
+                resid = np.asarray(vals[d], dtype=float) - f
+                sym = rf"\hat {d}" if calibrated else d
+                plot_deviation_map(fax, xy, resid, unit=unit, radius=radius, center=center,
+                                   max_edge=max_edge,
+                                   title=rf"$\Delta {sym}^d$ $-$ fit [{unit}]")
+            else:
+                plot_fitted_surface(fax, xy, fitted[d], zlabel=None, zlim=ax.get_zlim(),
+                                    max_edge=max_edge,
+                                    title=rf"fit $f_{{c,{d}}}(\mathbf{{r}})-{d}$ [{unit}]")
+        if title:
+            fig.suptitle(title)
+    return fig
+
+
+def figure_6(points_xy, deviations: Mapping[str, Any], fitted: Mapping[str, Any], *,
+             kind: str = "surface", **kwargs: Any) -> Figure:
+    """The paper's Figure 6: measurement before calibration and fitted functions.
+
+    Parameters
+    ----------
+    points_xy : (N, 2) array_like
+        Grid point positions [mm].
+    deviations : mapping of {"x", "y", "z"} to (N,) array_like
+        Measured deviations before calibration ``Δ^d`` [mm].
+    fitted : mapping of {"x", "y", "z"} to (N,) array_like
+        Fitted deviations ``f_c(r) - r`` [mm] (drawn in gray for surfaces).
+    kind : {"surface", "map"}, optional
+        3-D surfaces as in the paper (default) or 2-D maps with residuals.
+    **kwargs
+        Passed to :func:`figure_deviation`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    kwargs.setdefault("title", "Measurement before calibration and fitted functions")
+    return figure_deviation(points_xy, deviations, fitted_by_direction=fitted, kind=kind,
+                            calibrated=False, **kwargs)
+
+
+def figure_7(points_xy, deviations: Mapping[str, Any], *, kind: str = "surface",
+             **kwargs: Any) -> Figure:
+    """The paper's Figure 7: measurement after calibration, ``Δr̂^d``.
+
+    Parameters
+    ----------
+    points_xy : (N, 2) array_like
+        Grid point positions [mm].
+    deviations : mapping of {"x", "y", "z"} to (N,) array_like
+        Deviations after compensation [mm].
+    kind : {"surface", "map"}, optional
+        3-D surfaces as in the paper (default) or 2-D maps.
+    **kwargs
+        Passed to :func:`figure_deviation`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    kwargs.setdefault("title", "Measurement after calibration")
+    return figure_deviation(points_xy, deviations, kind=kind, calibrated=True, **kwargs)

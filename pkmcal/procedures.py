@@ -1,0 +1,179 @@
+"""Measurement procedures: drive a Rig over a grid and record into a Session.
+
+The procedures know only the device Protocols (:mod:`pkmcal.drivers.base`):
+the same code runs the simulated twin and a real machine.
+
+z scan (the paper's section 2.1, Figure 1): the digital indicator sits on the
+effector with its spindle along the tool axis. At each grid point the machine
+moves above the point at the retreat height, feeds down onto the table, waits
+until it has stopped and settled, reads the indicator, and retreats. Feeding
+from above at every point loads the carriages the same way each time, so
+backlash adds a constant that the datum removes. Before the grid, the machine
+touches the datum point (the grid centre) a few times: its mean reading is the
+zero of the map.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+import numpy as np
+from tqdm.auto import tqdm
+
+from .drivers.base import CompensatedMachine, IndicatorError, Rig
+from .session import Session
+from .workspace import CircularGrid, cycle_plan
+
+__all__ = ["Z_COLUMNS", "ZScanSettings", "IndicatorRangeError", "z_plan", "run_z_scan", "datum_index",
+           "session_grid"]
+
+Z_COLUMNS = ["phase", "cycle", "direction", "seq", "point", "x", "y", "z", "reading", "t_sim", "t_wall"]
+
+
+class IndicatorRangeError(RuntimeError):
+    """A reading at the end of the indicator's travel: no contact, or bottomed out."""
+
+
+@dataclass(frozen=True)
+class ZScanSettings:
+    """How the z scan moves and reads.
+
+    retreat : height of the approach and retreat moves above the grid plane [mm];
+        it must exceed the spindle preload plus the largest z error so the tip
+        lifts off the table between points.
+    feed_speed : speed of the feed onto the table [mm/s].
+    datum_touches : touches at the datum point before the scan.
+    read_retries : extra attempts when the indicator answers nothing.
+    range_margin : readings within this distance of either end of the travel are
+        refused [mm].
+    """
+
+    retreat: float = 10.0
+    feed_speed: float = 10.0
+    datum_touches: int = 10
+    read_retries: int = 2
+    range_margin: float = 0.05
+
+    def to_dict(self) -> dict:
+        return dict(vars(self))
+
+
+def datum_index(grid: CircularGrid) -> int:
+    """Index of the grid point nearest the grid centre (the datum)."""
+    return int(np.argmin(np.linalg.norm(grid.points[:, :2] - np.asarray(grid.center), axis=1)))
+
+
+def z_plan(grid: CircularGrid, cycles: int, directions: str, datum_touches: int) -> list[tuple]:
+    """Every reading of a z scan in order: (phase, cycle, direction, seq, point)."""
+    d = datum_index(grid)
+    plan = [("datum", -1, "datum", k, d) for k in range(int(datum_touches))]
+    for c, direction, order in cycle_plan(grid, cycles, directions):
+        plan += [("scan", c, direction, k, int(p)) for k, p in enumerate(order)]
+    return plan
+
+
+def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, directions: str = "blocks",
+               settings: ZScanSettings | None = None, compensation=None, resume: bool = False,
+               progress: bool = True, kind: str = "z", info: dict | None = None) -> Session:
+    """Scan the table with the indicator and record every raw reading.
+
+    Parameters
+    ----------
+    rig : Rig
+        Needs ``machine`` and ``indicator``.
+    session_path : path
+        Session folder (created; or continued with ``resume=True``).
+    grid : CircularGrid
+        Grid points r^d [mm] at the measurement height ``grid.z``.
+    cycles, directions : see :func:`pkmcal.workspace.cycle_plan` (the paper: 6, "blocks").
+    settings : ZScanSettings
+    compensation : Compensation, optional
+        When given, every move goes through it (a verification run).
+    resume : bool
+        Continue a session that stopped part-way: readings on disk are kept and
+        not taken again.
+    progress : bool
+        Show a ``tqdm`` progress bar.
+
+    Returns
+    -------
+    Session
+        The (finished) session; its records hold one row per reading.
+
+    Raises
+    ------
+    IndicatorRangeError
+        A reading at the end of the travel; names the grid point. The readings
+        before it are on disk: fix the setup and call again with ``resume=True``.
+    """
+    s = settings or ZScanSettings()
+    if rig.indicator is None:
+        raise ValueError("the rig has no indicator; the z scan needs one")
+    plan = z_plan(grid, cycles, directions, s.datum_touches)
+    identity = {"procedure": "z-scan", "grid": grid.to_dict(), "points": grid.size, "cycles": int(cycles),
+                "directions": directions, "settings": s.to_dict(), "machine": rig.name,
+                "compensation": getattr(compensation, "name", None) if compensation is not None else None}
+    meta = {"rig": rig.info, "readings_planned": len(plan)}
+    meta.update(info or {})
+    session = Session.open(session_path, kind=kind, columns=Z_COLUMNS, identity=identity, info=meta,
+                           resume=resume)
+    done = session.done(["phase", "cycle", "seq"])
+    todo = [p for p in plan if (p[0], p[1], p[3]) not in done]
+    machine = CompensatedMachine(rig.machine, compensation) if compensation is not None else rig.machine
+    points = grid.points
+    up = np.array([0.0, 0.0, s.retreat])
+    t_start = rig.clock.now()
+    try:
+        if todo:
+            machine.home()
+        for phase, cycle, direction, seq, point in tqdm(todo, disable=not progress, desc=f"{kind} scan",
+                                                         unit="pt"):
+            p = points[point]
+            machine.move_to(p + up)
+            machine.move_to(p, speed=s.feed_speed)
+            machine.wait_until_stopped()
+            reading = _read(rig, s, point, p)
+            session.append({"phase": phase, "cycle": cycle, "direction": direction, "seq": seq, "point": point,
+                            "x": p[0], "y": p[1], "z": p[2], "reading": reading, "t_sim": rig.clock.now(),
+                            "t_wall": time.time()})
+            machine.move_to(p + up)
+    except BaseException:
+        session.update_info(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
+        session.close()
+        raise
+    session.finish(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
+    session.close()
+    return session
+
+
+def _add_time(session: Session, seconds: float) -> float:
+    return float(session.metadata.get("info", {}).get("measurement_time_s", 0.0)) + float(seconds)
+
+
+def _read(rig: Rig, s: ZScanSettings, point: int, p: np.ndarray) -> float:
+    where = f"grid point {point} ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})"
+    for attempt in range(s.read_retries + 1):
+        try:
+            value = float(rig.indicator.read())
+            break
+        except IndicatorError as exc:
+            if attempt == s.read_retries:
+                raise IndicatorError(f"{exc} at {where}, {attempt + 1} attempts; check the cable and the "
+                                     "converter, then resume the session") from None
+    travel = float(rig.indicator.travel)
+    if value <= s.range_margin:
+        raise IndicatorRangeError(
+            f"indicator reads {value:.3f} mm at {where}: the spindle does not touch the table. Lower the "
+            "measurement height (grid z) or set the indicator with more preload, then resume the session.")
+    if value >= travel - s.range_margin:
+        raise IndicatorRangeError(
+            f"indicator reads {value:.3f} mm at {where}, the end of its {travel} mm travel: the machine is "
+            "pressing it in too far. Raise the measurement height or reduce the preload, then resume.")
+    return value
+
+
+def session_grid(session_or_path) -> CircularGrid:
+    """The grid a z session was measured on (from its metadata)."""
+    meta = session_or_path.metadata if isinstance(session_or_path, Session) else Session.load(session_or_path).metadata
+    return CircularGrid.from_dict(meta["identity"]["grid"])
+
