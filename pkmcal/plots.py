@@ -38,6 +38,9 @@ from collections.abc import Mapping
 from typing import Any
 
 import matplotlib as mpl
+import matplotlib.axes
+import matplotlib.colors
+import matplotlib.ticker
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
@@ -91,6 +94,8 @@ PUBLICATION_RC: dict[str, Any] = {
     "xtick.direction": "out",
     "ytick.direction": "out",
     "axes.grid": False,
+    "grid.linewidth": 0.4,
+    "grid.color": "0.85",
     "axes.titlepad": 4.0,
     "axes.labelpad": 2.0,
     "legend.frameon": False,
@@ -227,6 +232,15 @@ def save_figure(fig: Figure, path_stem: str | os.PathLike, *,
     ------
     ValueError
         If ``formats`` is empty or holds a format the canvas cannot write.
+    
+    Notes
+    -----
+    Constrained layout is iterative and, between draws, moves the axes by
+    floating-point round-off, which would change the bytes from one save to
+    the next.  Before writing, the figure's layout engine is therefore run
+    until the axes stop moving, every axes position is rounded to 1e-9 of the
+    figure size (invisible: ~1e-6 px at 300 dpi) and the engine is switched
+    off while saving, then restored.  The rounded positions stay on ``fig``.
     """
     if not formats:
         raise ValueError("save_figure needs at least one format, e.g. formats=('pdf', 'png')")
@@ -469,21 +483,21 @@ def _check_3d(ax3d) -> None:
 
 
 def _style_3d(ax3d, *, title: str | None, zlabel: str | None) -> None:
-    ax3d.set_xlabel("x [mm]", labelpad=-6)
-    ax3d.set_ylabel("y [mm]", labelpad=-6)
+    ax3d.set_xlabel("x [mm]", labelpad=-5)
+    ax3d.set_ylabel("y [mm]", labelpad=-3)
     if zlabel is not None:
-        ax3d.set_zlabel(zlabel, labelpad=-2)
-    ax3d.tick_params(axis="both", which="major", pad=-2)
-    ax3d.tick_params(axis="z", which="major", pad=0)
+        ax3d.set_zlabel(zlabel, labelpad=0)
+    ax3d.tick_params(axis="x", which="major", pad=-3)
+    ax3d.tick_params(axis="y", which="major", pad=-2)
+    ax3d.tick_params(axis="z", which="major", pad=1)
     ax3d.zaxis.set_major_locator(mpl.ticker.MaxNLocator(4))
     ax3d.xaxis.set_major_locator(mpl.ticker.MaxNLocator(3))
     ax3d.yaxis.set_major_locator(mpl.ticker.MaxNLocator(3))
     for axis in (ax3d.xaxis, ax3d.yaxis, ax3d.zaxis):
         axis.pane.set_facecolor((1, 1, 1, 0))
         axis.pane.set_edgecolor("0.6")
-        axis._axinfo["grid"]["linewidth"] = 0.3
-        axis._axinfo["grid"]["color"] = (0.85, 0.85, 0.85, 1.0)
-    ax3d.view_init(elev=25, azim=-60)
+    ax3d.view_init(elev=28, azim=-55)
+    ax3d.set_box_aspect((4, 4, 2.6), zoom=1.08)
     if title is not None:
         ax3d.set_title(title)
 
@@ -552,7 +566,7 @@ def plot_deviation_surface(ax3d, points_xy, values, *, fitted=None, title: str |
 
 def plot_fitted_surface(ax3d, points_xy, fitted, *, title: str | None = None,
                         zlabel: str | None = r"$\Delta z^d$ [mm]", zlim=None,
-                        max_edge: float | None = None, color: str = "0.6", alpha: float = 1.0):
+                        max_edge: float | None = None, color: str = "0.55", alpha: float = 1.0):
     """Fitted interpolation function alone, as a gray surface (Figure 6, gray panels).
 
     Parameters
@@ -570,7 +584,8 @@ def plot_fitted_surface(ax3d, points_xy, fitted, *, title: str | None = None,
     max_edge : float, optional
         Mask triangles with an edge longer than this [mm].
     color, alpha : optional
-        Surface colour and opacity.
+        Mid gray of the surface, shaded darker (low) to lighter (high) by
+        height, and its opacity.
 
     Returns
     -------
@@ -580,8 +595,14 @@ def plot_fitted_surface(ax3d, points_xy, fitted, *, title: str | None = None,
     _check_3d(ax3d)
     xy, v, _ = _clean(points_xy, fitted, name="fitted")
     tri = _triangulate(xy, max_edge=max_edge, what="fitted values")
-    surf = ax3d.plot_trisurf(tri, v, color=color, alpha=alpha, linewidth=0,
-                             antialiased=False, shade=True)
+    # Lighting normals are computed in data units, where a deviation surface
+    # (tenths of a mm over a 250 mm base) is almost flat; shade by height with
+    # a gray ramp instead, so the shape reads as in the paper's gray plots.
+    base = np.asarray(mpl.colors.to_rgb(color))
+    ramp = mpl.colors.LinearSegmentedColormap.from_list(
+        "pkmcal_gray", [np.clip(base * 0.6, 0, 1), np.clip(base + (1 - base) * 0.55, 0, 1)])
+    surf = ax3d.plot_trisurf(tri, v, cmap=ramp, alpha=alpha, linewidth=0,
+                             antialiased=False, shade=False)
     if zlim is None:
         _set_zlim(ax3d, v)
     else:
@@ -713,7 +734,7 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
         Mask triangles with an edge longer than this [mm].
     panel_size : (2,) floats, optional
         Width and height of one panel [in]; default (2.45, 2.25) for maps and
-        (2.45, 2.3) for surfaces.
+        (2.45, 2.05) for surfaces.
     style : bool, optional
         Build the figure inside :func:`publication_style` (default True).
 
@@ -744,7 +765,7 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
     vals = {d: values_by_direction[d] for d in dirs}
     ncols, nrows = len(dirs), 2 if fdirs else 1
     if panel_size is None:
-        panel_size = (2.45, 2.25) if kind == "map" else (2.45, 2.3)
+        panel_size = (2.45, 2.25) if kind == "map" else (2.45, 2.05)
     height = panel_size[1] * nrows + (0.3 if title else 0.0)
     ctx = publication_style() if style else contextlib.nullcontext()
     with ctx:
@@ -768,7 +789,7 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
                 continue
             fax = fig.add_subplot(nrows, ncols, ncols + j + 1, label=f"panel:{d}:fit", **sub)
             if kind == "map":
-                _, v, keep = _clean(xy, vals[d])
+                _clean(xy, vals[d])  # validate shapes before computing the residual
                 f = np.asarray(fitted[d], dtype=float)
                 if f.shape != (xy.shape[0],):
                     raise ValueError(f"fitted_by_direction[{d!r}] must have shape ({xy.shape[0]},), "

@@ -15,8 +15,10 @@ zero of the map.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -25,7 +27,7 @@ from .session import Session
 from .workspace import CircularGrid, cycle_plan
 
 __all__ = ["Z_COLUMNS", "ZScanSettings", "IndicatorRangeError", "z_plan", "run_z_scan", "datum_index",
-           "session_grid"]
+           "session_grid", "XY_COLUMNS", "XYScanSettings", "xy_plan", "run_xy_scan"]
 
 Z_COLUMNS = ["phase", "cycle", "direction", "seq", "point", "x", "y", "z", "reading", "t_sim", "t_wall"]
 
@@ -112,7 +114,7 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
     plan = z_plan(grid, cycles, directions, s.datum_touches)
     identity = {"procedure": "z-scan", "grid": grid.to_dict(), "points": grid.size, "cycles": int(cycles),
                 "directions": directions, "settings": s.to_dict(), "machine": rig.name,
-                "compensation": getattr(compensation, "name", None) if compensation is not None else None}
+                "compensation": _comp_name(compensation)}
     meta = {"rig": rig.info, "readings_planned": len(plan)}
     meta.update(info or {})
     session = Session.open(session_path, kind=kind, columns=Z_COLUMNS, identity=identity, info=meta,
@@ -177,3 +179,141 @@ def session_grid(session_or_path) -> CircularGrid:
     meta = session_or_path.metadata if isinstance(session_or_path, Session) else Session.load(session_or_path).metadata
     return CircularGrid.from_dict(meta["identity"]["grid"])
 
+
+
+# ---------------------------------------------------------------------------- x-y scan
+
+XY_COLUMNS = ["phase", "cycle", "direction", "seq", "point", "x", "y", "z", "laser_png", "led_png",
+              "t_sim", "t_wall"]
+
+
+@dataclass(frozen=True)
+class XYScanSettings:
+    """How the x-y scan moves and lights the board.
+
+    laser_output, led_output : names of the controller outputs that switch the
+        laser pointer and the LEDs (the paper switches them from the controller).
+    png_compression : PNG compression level 0-9 (1: fast, images are noisy anyway).
+    """
+
+    laser_output: str = "laser"
+    led_output: str = "leds"
+    png_compression: int = 1
+
+    def to_dict(self) -> dict:
+        return dict(vars(self))
+
+
+def xy_plan(grid: CircularGrid, cycles: int, directions: str) -> list[tuple]:
+    """Every stop of an x-y scan in order: (phase, cycle, direction, seq, point)."""
+    return [("scan", c, direction, k, int(p)) for c, direction, order in cycle_plan(grid, cycles, directions)
+            for k, p in enumerate(order)]
+
+
+def _write_png(path, image, compression: int) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
+    if not ok:
+        raise RuntimeError(f"could not encode the image for {path}")
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(buf.tobytes())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, directions: str = "blocks",
+                z_compensation=None, settings: XYScanSettings | None = None, compensation=None,
+                resume: bool = False, progress: bool = True, kind: str = "xy", info: dict | None = None) -> Session:
+    """Stop at every grid point and take the laser image and the LED image.
+
+    At each point (the paper's section 2.2): move, wait until stopped and
+    settled, laser on and LEDs off -> grab; laser off and LEDs on -> grab. Both
+    images go into the session as PNG (``images/cCC/pPPPPP_laser.png`` and
+    ``_led.png``) before the record that names them is appended, so a record
+    always points at complete files. Processing is a separate batch step
+    (:func:`pkmcal.xyprocess.process_xy_session`).
+
+    Parameters
+    ----------
+    z_compensation : Compensation, optional
+        The z calibration, active during the scan so the camera-to-board
+        distance stays constant (the paper runs the x-y session after the z one).
+    compensation : Compensation, optional
+        A full compensation (verification runs); takes precedence.
+    Other parameters as :func:`run_z_scan`.
+    """
+    s = settings or XYScanSettings()
+    if rig.camera is None:
+        raise ValueError("the rig has no camera; the x-y scan needs one")
+    plan = xy_plan(grid, cycles, directions)
+    active = compensation if compensation is not None else z_compensation
+    identity = {"procedure": "xy-scan", "grid": grid.to_dict(), "points": grid.size, "cycles": int(cycles),
+                "directions": directions, "settings": s.to_dict(), "machine": rig.name,
+                "camera": {"width": int(rig.camera.width), "height": int(rig.camera.height)},
+                "compensation": _comp_name(active)}
+    meta = {"rig": rig.info, "readings_planned": len(plan)}
+    meta.update(info or {})
+    session = Session.open(session_path, kind=kind, columns=XY_COLUMNS, identity=identity, info=meta,
+                           resume=resume)
+    done = session.done(["phase", "cycle", "seq"])
+    todo = [p for p in plan if (p[0], p[1], p[3]) not in done]
+    machine = CompensatedMachine(rig.machine, active) if active is not None else rig.machine
+    points = grid.points
+    root = Path(session.path)
+    t_start = rig.clock.now()
+    try:
+        if todo:
+            machine.home()
+        for phase, cycle, direction, seq, point in tqdm(todo, disable=not progress, desc=f"{kind} scan",
+                                                         unit="pt"):
+            p = points[point]
+            machine.move_to(p)
+            machine.wait_until_stopped()
+            machine.set_output(s.led_output, 0.0)
+            machine.set_output(s.laser_output, 1.0)
+            laser = _grab(rig, point, p, "laser")
+            machine.set_output(s.laser_output, 0.0)
+            machine.set_output(s.led_output, 1.0)
+            led = _grab(rig, point, p, "LED")
+            machine.set_output(s.led_output, 0.0)
+            folder = root / "images" / f"c{cycle:02d}"
+            folder.mkdir(parents=True, exist_ok=True)
+            names = (f"images/c{cycle:02d}/p{point:05d}_laser.png", f"images/c{cycle:02d}/p{point:05d}_led.png")
+            _write_png(root / names[0], laser, s.png_compression)
+            _write_png(root / names[1], led, s.png_compression)
+            session.append({"phase": phase, "cycle": cycle, "direction": direction, "seq": seq, "point": point,
+                            "x": p[0], "y": p[1], "z": p[2], "laser_png": names[0], "led_png": names[1],
+                            "t_sim": rig.clock.now(), "t_wall": time.time()})
+    except BaseException:
+        session.update_info(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
+        session.close()
+        raise
+    session.finish(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
+    session.close()
+    return session
+
+
+def _comp_name(comp):
+    if comp is None:
+        return None
+    name = getattr(comp, "name", None)
+    if name is None and hasattr(comp, "meta"):
+        name = "+".join(f"{d}:{comp.meta.get(d + '_scheme')}" for d in "xyz" if comp.meta.get(d + "_scheme"))
+    return name or type(comp).__name__
+
+
+def _grab(rig: Rig, point: int, p: np.ndarray, which: str) -> np.ndarray:
+    from .drivers.base import DeviceError
+
+    try:
+        img = rig.camera.grab()
+    except DeviceError as exc:
+        raise DeviceError(f"{exc} (grabbing the {which} image at grid point {point} "
+                          f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})); check the camera, then resume the session") from None
+    if img is None:
+        raise DeviceError(f"the camera returned no frame for the {which} image at grid point {point} "
+                          f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}); check the camera, then resume the session")
+    return img

@@ -1,6 +1,6 @@
 """Devices behind Protocols (base), their simulated twins (sim)."""
 
-from .base import (Clock, CompensatedMachine, DeviceError, Indicator, IndicatorError, Machine, Rig,
+from .base import (Camera, Clock, CompensatedMachine, DeviceError, Indicator, IndicatorError, Machine, Rig,
                    WallClock)
 from .sim import SimClock, SimIndicator, SimMachine, open_sim_rig
 
@@ -11,5 +11,5 @@ def open_rig(spec="sim", *, seed=None) -> Rig:
     return open_sim_rig("paper_like" if spec == "sim" else spec, seed=seed)
 
 
-__all__ = ["Machine", "Indicator", "Clock", "Rig", "DeviceError", "IndicatorError", "WallClock",
+__all__ = ["Machine", "Indicator", "Camera", "Clock", "Rig", "DeviceError", "IndicatorError", "WallClock",
            "CompensatedMachine", "SimMachine", "SimIndicator", "SimClock", "open_sim_rig", "open_rig"]

@@ -13,7 +13,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Machine", "Indicator", "Clock", "Rig", "DeviceError", "IndicatorError", "WallClock",
+__all__ = ["Machine", "Indicator", "Camera", "Clock", "Rig", "DeviceError", "IndicatorError", "WallClock",
            "CompensatedMachine"]
 
 
@@ -58,6 +58,17 @@ class Indicator(Protocol):
 
 
 @runtime_checkable
+class Camera(Protocol):
+    """A camera with fixed settings (no automatic exposure, white balance or focus)."""
+
+    width: int
+    height: int
+
+    def grab(self) -> np.ndarray:
+        """A fresh frame, (height, width) uint8 grey [grey levels]; DeviceError if none."""
+
+
+@runtime_checkable
 class Clock(Protocol):
     """Time source of a rig [s]: the wall clock, or the simulator's motion clock."""
 
@@ -80,6 +91,7 @@ class Rig:
     ----------
     machine : Machine
     indicator : Indicator or None
+    camera : Camera or None
     clock : Clock
         Measurement time: simulated seconds on the simulator, real ones on hardware.
     name : str
@@ -90,12 +102,13 @@ class Rig:
 
     machine: Machine
     indicator: Indicator | None = None
+    camera: Camera | None = None
     clock: Clock = field(default_factory=WallClock)
     name: str = "machine"
     info: dict[str, Any] = field(default_factory=dict)
 
     def close(self) -> None:
-        for dev in (self.machine, self.indicator):
+        for dev in (self.machine, self.indicator, self.camera):
             close = getattr(dev, "close", None)
             if callable(close):
                 close()

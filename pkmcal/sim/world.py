@@ -40,6 +40,7 @@ class SimWorld:
         self.rng = rng if rng is not None else np.random.default_rng(self.spec.seed)
         self.time = 0.0                       # simulated seconds
         self.outputs: dict[str, float] = {}
+        self.moves = 0                        # counts moves: devices that change per stop key on it
         s = self.spec
         self._backlash = np.asarray(s.backlash, dtype=float)
         self.home()
@@ -85,6 +86,7 @@ class SimWorld:
         duration = s.motion.move_time(float(np.linalg.norm(r - self._commanded)), speed)
         self._commanded = r
         self._tcp = None
+        self.moves += 1
         self.time += duration
         return duration
 
