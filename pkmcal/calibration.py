@@ -13,11 +13,13 @@ import numpy as np
 from .compensation import Compensation, Region
 from .errormap import ErrorMap, deviation_stats, z_error_map
 from .fitting import Fitter, make_fitter
+from .fitting.grid import _GridFitter
 from .procedures import ZScanSettings, run_z_scan, session_grid
 from .session import Session
 from .workspace import CircularGrid
 
-__all__ = ["load_z_map", "fit_map", "z_compensation", "region_of", "verify_z", "table2_rows"]
+__all__ = ["load_z_map", "fit_map", "z_compensation", "region_of", "verify_z", "table2_rows", "fit_xy",
+           "xyz_compensation"]
 
 
 def load_z_map(session_path, **kwargs) -> ErrorMap:
@@ -90,3 +92,62 @@ def table2_rows(emap: ErrorMap, stage: str, scheme: str) -> dict:
     """One Table II row (direction, stage, scheme, mean_abs, max_abs, points)."""
     return {"direction": emap.direction, "stage": stage, "scheme": scheme,
             **deviation_stats(emap.deviation[emap.usable])}
+
+
+def fit_xy(emap_x: ErrorMap, emap_y: ErrorMap, scheme: str = "cubic", *, iterations: int = 30,
+           **kwargs) -> tuple[Fitter, Fitter]:
+    """Fit the inverse map f_c in x and y: physical target -> Delta x^d, Delta y^d.
+
+    Scattered schemes (the polynomials, as in the paper) are fitted by least
+    squares directly on the measured physical positions r^p_i with values
+    r^d_i - r^p_i. Grid schemes need their data on the lattice, which the
+    physical positions are not: they interpolate the *forward* error
+    e(r^d) = r^p - r^d on the commanded lattice, invert it at every lattice node
+    t by the fixed-point iteration r <- t - e(r) (it converges because the
+    error's gradient is far below 1), and interpolate the inverse deviation
+    r - t on the lattice.
+
+    Returns
+    -------
+    (Fitter for Delta x, Fitter for Delta y)
+    """
+    if emap_x.physical is None:
+        raise ValueError("the x-y error maps carry no physical positions; build them with xy_error_maps")
+    ok = emap_x.usable & emap_y.usable
+    if not ok.any():
+        raise ValueError("the x-y error maps have no usable point to fit")
+    cmd = emap_x.points[ok, :2]
+    phys = emap_x.physical[ok, :2]
+    dev = np.column_stack([emap_x.deviation[ok], emap_y.deviation[ok]])
+    probe = make_fitter(scheme, **kwargs)
+    if not isinstance(probe, _GridFitter):
+        fx = probe.fit(phys, dev[:, 0])
+        fy = make_fitter(scheme, **kwargs).fit(phys, dev[:, 1])
+        return fx, fy
+    ex = probe.fit(cmd, -dev[:, 0])
+    ey = make_fitter(scheme, **kwargs).fit(cmd, -dev[:, 1])
+    r = cmd.copy()
+    for _ in range(iterations):
+        nxt = cmd - np.column_stack([ex.predict(r), ey.predict(r)])
+        step = np.max(np.abs(nxt - r))
+        r = nxt
+        if step < 1e-9:
+            break
+    inv = r - cmd
+    fx = make_fitter(scheme, **kwargs).fit(cmd, inv[:, 0])
+    fy = make_fitter(scheme, **kwargs).fit(cmd, inv[:, 1])
+    return fx, fy
+
+
+def xyz_compensation(emap_x: ErrorMap, emap_y: ErrorMap, emap_z: ErrorMap | None, xy_scheme: str = "cubic",
+                     z_scheme: str | None = None, **kwargs) -> Compensation:
+    """The full compensation of eq. 11: x and y fitted to the x-y maps, z to the z map.
+
+    ``z_scheme`` defaults to ``xy_scheme``. The region is the x-y grid's circle.
+    """
+    fx, fy = fit_xy(emap_x, emap_y, xy_scheme, **kwargs)
+    fz = fit_map(emap_z, z_scheme or xy_scheme) if emap_z is not None else None
+    meta = {"x_scheme": fx.name, "y_scheme": fy.name, "z_scheme": fz.name if fz is not None else None,
+            "xy_session": emap_x.meta.get("session"),
+            "z_session": emap_z.meta.get("session") if emap_z is not None else None}
+    return Compensation(x=fx, y=fy, z=fz, region=region_of(emap_x), meta=meta)

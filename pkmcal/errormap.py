@@ -47,6 +47,9 @@ class ErrorMap:
         when no reading is left; "excluded" when a user left it out.
     meta : dict
         Provenance (session, datum, grid spacing).
+    physical : (N, 3) ndarray or None
+        Estimated physical positions r^p_i [mm] (x-y maps: where the spot really
+        was); the inputs of a fit of f_c (physical -> command).
     """
 
     direction: str
@@ -57,6 +60,7 @@ class ErrorMap:
     rejected: np.ndarray
     flags: np.ndarray
     meta: dict = field(default_factory=dict)
+    physical: np.ndarray | None = None
 
     @property
     def usable(self) -> np.ndarray:
@@ -71,18 +75,21 @@ class ErrorMap:
             raise IndexError(f"point index out of range 0..{len(flags) - 1}: {idx.tolist()}")
         flags[idx] = "excluded"
         return ErrorMap(self.direction, self.points, self.deviation, self.spread, self.count,
-                        self.rejected, flags, dict(self.meta))
+                        self.rejected, flags, dict(self.meta), self.physical)
 
     def stats(self) -> dict:
         """Mean and max absolute deviation over the usable points [mm]."""
         return deviation_stats(self.deviation[self.usable])
 
     def to_frame(self) -> pd.DataFrame:
-        return pd.DataFrame({
+        df = pd.DataFrame({
             "point": np.arange(len(self.points)), "x": self.points[:, 0], "y": self.points[:, 1],
             "z": self.points[:, 2], "deviation": self.deviation, "spread": self.spread,
             "count": self.count, "rejected": self.rejected, "flags": self.flags,
         })
+        if self.physical is not None:
+            df["physical_x"], df["physical_y"], df["physical_z"] = self.physical.T
+        return df
 
     def save(self, path) -> None:
         """CSV with a JSON sidecar (``<path>.json``) for direction and meta; atomic."""
@@ -104,9 +111,11 @@ class ErrorMap:
         if missing:
             raise ValueError(f"{path}: not an error map, missing column(s) {sorted(missing)}")
         flags = df["flags"].astype(str).replace("nan", "").to_numpy(dtype=object)
+        phys_cols = ["physical_x", "physical_y", "physical_z"]
+        physical = df[phys_cols].to_numpy(float) if set(phys_cols) <= set(df.columns) else None
         return cls(head["direction"], df[["x", "y", "z"]].to_numpy(float), df["deviation"].to_numpy(float),
                    df["spread"].to_numpy(float), df["count"].to_numpy(int), df["rejected"].to_numpy(int),
-                   flags, head.get("meta", {}))
+                   flags, head.get("meta", {}), physical)
 
 
 def _atomic_write(path: Path, text: str) -> None:

@@ -1,0 +1,230 @@
+"""Batch processing of an x-y session: the stored images -> spot positions -> x and y error maps.
+
+Processing is separate from measuring: the raw session (records + PNG images)
+is the record, and this step can be re-run with another detector or locator
+without touching the machine. It runs in parallel over all cores through a
+``concurrent.futures.Executor`` that the caller may pass in (a process pool by
+default; a ``dask.distributed`` client's ``get_executor()`` works the same way).
+
+Every image pair gives one row of the results table; a pair that cannot be
+measured (no board, dark or saturated image, spot outside the view, wrong size,
+corrupt PNG) is flagged with the reason and left out of the fit, and the batch
+goes on.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from .errormap import ErrorMap, _atomic_write, _robust_keep
+from .session import Session
+from .vision.datum import RigidTransform, unwrap_squares
+from .workspace import CircularGrid
+
+__all__ = ["RESULT_COLUMNS", "process_xy_session", "process_pair", "xy_error_maps", "load_xy_results"]
+
+RESULT_COLUMNS = ["point", "cycle", "direction", "seq", "x", "y", "z", "frac_u", "frac_v", "square_white",
+                  "n_corners", "reproj_rms_px", "spot_peak", "spot_saturated_px", "detector", "locator",
+                  "flag", "reason"]
+RESULTS_FILE = "xy_results.csv"
+
+
+def _read_grey(path: Path):
+    import cv2
+
+    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
+    if data is None or data.size == 0:
+        return None
+    return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+
+
+def process_pair(root: str, row: dict, options: dict) -> dict:
+    """Measure one stored image pair; never raises for a bad image (flags it).
+
+    Parameters
+    ----------
+    root : session folder; row : the session record; options : measure_point
+        keyword arguments plus ``intrinsics`` (dict or None) and ``expected_shape``.
+    """
+    from .vision.corners import DetectionFailure
+    from .vision.intrinsics import Intrinsics
+    from .vision.measure import measure_point
+
+    out = {k: row[k] for k in ("point", "cycle", "direction", "seq", "x", "y", "z")}
+    out.update({"frac_u": np.nan, "frac_v": np.nan, "square_white": "", "n_corners": 0, "reproj_rms_px": np.nan,
+                "spot_peak": np.nan, "spot_saturated_px": 0, "detector": options.get("detector", ""),
+                "locator": options.get("locator", ""), "flag": "", "reason": ""})
+    imgs = []
+    for key in ("laser_png", "led_png"):
+        img = _read_grey(Path(root) / row[key])
+        if img is None:
+            out.update(flag="corrupt_image", reason=f"{row[key]}: missing, empty or not a readable PNG")
+            return out
+        if img.ndim == 3:
+            img = img[..., 0]
+        imgs.append(img)
+    opts = dict(options)
+    intr = opts.pop("intrinsics", None)
+    if isinstance(intr, dict):
+        intr = Intrinsics.from_dict(intr)
+    try:
+        m = measure_point(imgs[0], imgs[1], intrinsics=intr, **opts)
+    except DetectionFailure as exc:
+        out.update(flag=exc.reason, reason=f"{row['laser_png']}: {exc}")
+        return out
+    out.update(frac_u=float(m.fraction[0]), frac_v=float(m.fraction[1]), square_white=bool(m.square_is_white),
+               n_corners=int(m.n_corners), reproj_rms_px=float(m.reproj_rms_px),
+               spot_peak=float(m.quality.get("spot_peak", np.nan)),
+               spot_saturated_px=int(m.quality.get("spot_saturated_px", 0)))
+    return out
+
+
+def _chunks(items, size):
+    for i in range(0, len(items), size):
+        yield items[i:i + size]
+
+
+def _process_chunk(root: str, rows: list, options: dict) -> list:
+    return [process_pair(root, r, options) for r in rows]
+
+
+def process_xy_session(session_path, *, intrinsics=None, square: float = 10.0, detector: str = "opencv",
+                       locator: str = "weighted", image_axes: str = "x+y-", executor: Executor | None = None,
+                       workers: int | None = None, chunk: int = 32, progress: bool = True,
+                       write: bool = True) -> pd.DataFrame:
+    """Process every image pair of an x-y session.
+
+    Parameters
+    ----------
+    session_path : path of the x-y session folder
+    intrinsics : Intrinsics or None
+        Camera intrinsics; corner and spot pixels are undistorted with them.
+    square : float
+        The board's square side [mm] (ground truth, corrected for print scale
+        if the rulers were measured).
+    detector, locator : str
+        ``"opencv"`` or ``"paper"``; ``"weighted"`` or ``"threshold"``.
+    executor : concurrent.futures.Executor, optional
+        Where the work runs; default a process pool with ``workers`` processes
+        (default: all cores).
+    write : bool
+        Write the table into the session as ``xy_results.csv`` (atomic).
+
+    Returns
+    -------
+    DataFrame
+        One row per image pair, columns ``RESULT_COLUMNS``.
+    """
+    session = Session.load(session_path)
+    records = session.records()
+    shape = (int(session.metadata["identity"]["camera"]["height"]),
+             int(session.metadata["identity"]["camera"]["width"]))
+    options = {"square": float(square), "detector": detector, "locator": locator, "image_axes": image_axes,
+               "expected_shape": shape,
+               "intrinsics": intrinsics.to_dict() if hasattr(intrinsics, "to_dict") else intrinsics}
+    rows = records.to_dict("records")
+    root = str(Path(session_path))
+    results = []
+    own = executor is None
+    if own:
+        n = workers or os.cpu_count() or 1
+        executor = ProcessPoolExecutor(max_workers=n) if n > 1 and len(rows) > chunk else None
+    try:
+        bar = tqdm(total=len(rows), disable=not progress, desc="x-y images", unit="pt")
+        if executor is None:
+            for r in rows:
+                results.append(process_pair(root, r, options))
+                bar.update(1)
+        else:
+            futures = [executor.submit(_process_chunk, root, c, options) for c in _chunks(rows, chunk)]
+            for f in as_completed(futures):
+                part = f.result()
+                results += part
+                bar.update(len(part))
+        bar.close()
+    finally:
+        if own and executor is not None:
+            executor.shutdown()
+    df = pd.DataFrame(results, columns=RESULT_COLUMNS).sort_values(["cycle", "seq"]).reset_index(drop=True)
+    if write:
+        _atomic_write(Path(session_path) / RESULTS_FILE, df.to_csv(index=False, float_format="%.9g"))
+    return df
+
+
+def load_xy_results(session_path) -> pd.DataFrame:
+    """The results table written by :func:`process_xy_session`."""
+    path = Path(session_path) / RESULTS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: process the session first (process_xy_session)")
+    df = pd.read_csv(path, keep_default_na=False, na_values=["", "nan", "NaN"])
+    df["flag"] = df["flag"].fillna("").astype(str)
+    return df
+
+
+def xy_error_maps(results: pd.DataFrame, grid: CircularGrid, *, square: float = 10.0,
+                  rotation_guess: float = 0.0, outlier_k: float = 5.0, outlier_floor: float = 0.01,
+                  exclude=(), meta: dict | None = None) -> tuple[ErrorMap, ErrorMap, RigidTransform]:
+    """The Delta x^d and Delta y^d maps (eq. 10) from a processed x-y session.
+
+    Each measured spot is put on the board (its square from the commanded
+    position, :func:`pkmcal.vision.datum.unwrap_squares`), the board frame is
+    aligned to the machine frame (rigid, least squares over all points), and
+    the physical position r^p = T(b) is averaged per grid point over cycles.
+    The deviation is Delta r^d = r^d - r^p, the correction to add to a command.
+    The maps also carry the physical positions (``ErrorMap.physical``), the
+    inputs of the paper's fit of f_c (physical -> command).
+
+    Returns
+    -------
+    (ErrorMap x, ErrorMap y, RigidTransform board -> machine)
+    """
+    pts = grid.points
+    r = results.reset_index(drop=True)
+    usable = (r["flag"].astype(str) == "") & np.isfinite(r["frac_u"]) & np.isfinite(r["frac_v"])
+    excluded_points = set(int(p) for p in exclude)
+    usable &= ~r["point"].isin(excluded_points)
+    frac = np.where(usable.to_numpy()[:, None], r[["frac_u", "frac_v"]].to_numpy(float), np.nan)
+    white = r["square_white"].astype(str).str.lower().isin(["true", "1"]).to_numpy()
+    un = unwrap_squares(r[["x", "y"]].to_numpy(float), frac, white, square, rotation_guess=rotation_guess)
+    phys = un.transform.machine_from_board(un.board)
+    good = (un.flags == "") & np.isfinite(phys).all(axis=1)
+    n = len(pts)
+    dev = {a: np.full(n, np.nan) for a in "xy"}
+    spread = {a: np.full(n, np.nan) for a in "xy"}
+    count = np.zeros(n, dtype=int)
+    rejected = np.zeros(n, dtype=int)
+    flags = np.full(n, "missing", dtype=object)
+    physical = np.full((n, 3), np.nan)
+    pidx = r["point"].to_numpy(int)
+    reasons = {}
+    for i in range(len(r)):
+        if not good[i] and pidx[i] not in reasons:
+            reasons[pidx[i]] = r.loc[i, "flag"] or un.flags[i]
+    for p in np.unique(pidx):
+        rows = np.flatnonzero((pidx == p) & good)
+        if rows.size == 0:
+            flags[p] = "excluded" if p in excluded_points else f"missing: {reasons.get(p, 'no image')}"
+            continue
+        keep = _robust_keep(phys[rows, 0], outlier_k, outlier_floor) & _robust_keep(phys[rows, 1], outlier_k,
+                                                                                       outlier_floor)
+        use = rows[keep]
+        count[p] = use.size
+        rejected[p] = rows.size - use.size
+        mean = phys[use].mean(axis=0)
+        physical[p] = [mean[0], mean[1], pts[p, 2]]
+        for k, a in enumerate("xy"):
+            dev[a][p] = pts[p, k] - mean[k]
+            spread[a][p] = phys[use, k].std(ddof=1) if use.size > 1 else 0.0
+        flags[p] = "outlier" if rejected[p] else ""
+    m = {"datum": un.transform.to_dict(), "grid": grid.to_dict(), "square": square,
+         "unwrap_flags": {str(k): int(v) for k, v in zip(*np.unique(un.flags[un.flags != ""], return_counts=True))}}
+    m.update(meta or {})
+    maps = tuple(ErrorMap(a, pts, dev[a], spread[a], count, rejected, flags.copy(), dict(m), physical.copy())
+                 for a in "xy")
+    return maps[0], maps[1], un.transform
