@@ -87,13 +87,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .session import SessionError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except KeyboardInterrupt:
         print("interrupted; the sessions on disk are consistent: run again with --resume", file=sys.stderr)
         return 130
-    except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as exc:
+    except (ValueError, FileExistsError, FileNotFoundError, RuntimeError, SessionError) as exc:
         print(f"pkmcal {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -270,12 +270,6 @@ def machine_spec_from_dict(data: dict, source: str = "<dict>") -> MachineSpec:
     nominal = _geometry(data.get("nominal", {}), None, source, "nominal")
     true = _geometry(data.get("true", {}), nominal, source, "true")
     err = data.get("errors", {})
-    errors = ErrorField(
-        bumps=tuple(Bump(tuple(b["center"]), float(b["sigma"]), _triple(b["amplitude"]))
-                    for b in err.get("bumps", [])),
-        waves=tuple(Wave(float(w["direction"]), float(w["wavelength"]), float(w["phase"]),
-                         _triple(w["amplitude"])) for w in err.get("waves", [])),
-    )
     missing = [f"errors.{kind}[{i}].{k}" for kind, schema in (("bumps", BUMP), ("waves", WAVE))
                for i, item in enumerate(err.get(kind, [])) for k in schema if k not in item]
     t = data.get("table", {})
@@ -283,6 +277,12 @@ def machine_spec_from_dict(data: dict, source: str = "<dict>") -> MachineSpec:
                 for k in FLAT if k not in item]
     if missing:
         raise MachineSpecError(f"{source}: missing field '{missing[0]}'")
+    errors = ErrorField(
+        bumps=tuple(Bump(tuple(b["center"]), float(b["sigma"]), _triple(b["amplitude"]))
+                    for b in err.get("bumps", [])),
+        waves=tuple(Wave(float(w["direction"]), float(w["wavelength"]), float(w["phase"]),
+                         _triple(w["amplitude"])) for w in err.get("waves", [])),
+    )
     table = TableSpec(z=float(t.get("z", 0.0)), tilt_x=float(t.get("tilt_x", 0.0)),
                       tilt_y=float(t.get("tilt_y", 0.0)),
                       flatness=tuple(Bump(tuple(b["center"]), float(b["sigma"]), (0.0, 0.0, float(b["amplitude"])))

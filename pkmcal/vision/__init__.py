@@ -1,0 +1,3 @@
+"""Image processing for the x-y measurement: camera intrinsics, chessboard corners, laser spot, homography."""
+
+from .intrinsics import Intrinsics, IntrinsicsError, calibrate_camera, find_chessboard, render_calibration_views

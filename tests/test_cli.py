@@ -1,0 +1,112 @@
+"""Tests of the ``pkmcal`` command line (in-process: pkmcal.cli.main)."""
+
+import pandas as pd
+import pytest
+
+from pkmcal.cli import main
+from pkmcal.session import SessionMismatchError
+
+TABLE2 = ["direction", "stage", "scheme", "mean_abs", "max_abs", "points"]
+
+
+@pytest.fixture(scope="module")
+def quick_demo(tmp_path_factory):
+    """One ``pkmcal demo --quick`` run, shared by the tests that read its folder."""
+    out = tmp_path_factory.mktemp("cli") / "demo"
+    code = main(["demo", "--quick", "--no-progress", "--out", str(out)])
+    return code, out
+
+
+def test_demo_quick_writes_the_results_folder(quick_demo, capsys):
+    code, out = quick_demo
+    assert code == 0
+    for name in ("table2.csv", "summary.md", "figure_6_z.pdf", "figure_6_z.png", "figure_7_z.pdf",
+                 "figure_7_z.png", "compensation_cubic.json"):
+        assert (out / name).is_file(), name
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "figure_6_z.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "figure_7_z.pdf").read_bytes()[:5] == b"%PDF-"
+    summary = (out / "summary.md").read_text(encoding="utf-8")
+    assert "Table II" in summary and "paper_like" in summary
+
+
+def test_demo_table2_columns_and_rows(quick_demo):
+    _, out = quick_demo
+    t = pd.read_csv(out / "table2.csv")
+    assert list(t.columns[:6]) == TABLE2
+    rows = set(zip(t["stage"], t["scheme"]))
+    for row in [("before", "none"), ("after", "cubic"), ("after", "bicubic"), ("after", "bilinear"),
+                ("after", "oracle")]:
+        assert row in rows, row
+    assert (t["direction"] == "z").all()
+    assert (t["points"] > 0).all()
+    before = t[(t["stage"] == "before")]["mean_abs"].iloc[0]
+    after = t[(t["stage"] == "after")]
+    assert before > 0.3
+    assert (after["mean_abs"] < 0.05).all()
+    assert (after["max_abs"] >= after["mean_abs"]).all()
+
+
+def test_demo_again_without_resume_exits_2_naming_the_folder(quick_demo, capsys):
+    code, out = quick_demo
+    assert code == 0
+    capsys.readouterr()
+    assert main(["demo", "--quick", "--no-progress", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "--resume" in err
+    assert "Traceback" not in err
+
+
+def test_demo_resume_with_another_spacing_exits_2(quick_demo, capsys):
+    _, out = quick_demo
+    capsys.readouterr()
+    assert main(["demo", "--quick", "--no-progress", "--resume", "--spacing", "25", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "identity.grid.spacing" in err and str(out) in err
+
+
+def test_demo_malformed_machine_exits_2_naming_file_and_field(tmp_path, capsys):
+    bad = tmp_path / "machine.toml"
+    bad.write_text("[nominal]\nrod_lenght = 350.0\n", encoding="utf-8")
+    out = tmp_path / "out"
+    assert main(["demo", "--quick", "--no-progress", "--machine", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "nominal.rod_lenght" in err and "rod_length" in err
+    assert not (out / "sessions").exists()
+
+
+def test_demo_wrong_type_in_machine_exits_2(tmp_path, capsys):
+    bad = tmp_path / "machine.toml"
+    bad.write_text("[indicator]\ntravel = \"long\"\n", encoding="utf-8")
+    assert main(["demo", "--quick", "--no-progress", "--machine", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "indicator.travel" in err
+
+
+def test_demo_missing_machine_file_exits_2(tmp_path, capsys):
+    missing = tmp_path / "nope.toml"
+    assert main(["demo", "--quick", "--no-progress", "--machine", str(missing), "--out", str(tmp_path / "o")]) == 2
+    assert str(missing) in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("spacing", ["0", "-5"])
+def test_demo_bad_spacing_exits_2(tmp_path, capsys, spacing):
+    out = tmp_path / "out"
+    assert main(["demo", "--quick", "--no-progress", "--spacing", spacing, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--spacing" in err and "positive" in err
+    assert not out.exists()
+
+
+def test_demo_bad_cycles_exits_2(tmp_path, capsys):
+    assert main(["demo", "--quick", "--no-progress", "--cycles", "0", "--out", str(tmp_path / "o")]) == 2
+    assert "--cycles" in capsys.readouterr().err
+
+
+def test_unknown_command_and_conflicting_flags_are_usage_errors(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["nonsense"])
+    assert info.value.code == 2
+    with pytest.raises(SystemExit) as info:
+        main(["demo", "--quick", "--paper"])
+    assert info.value.code == 2
