@@ -42,17 +42,17 @@ Examples
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import pathlib
-import secrets
 from dataclasses import dataclass
 from numbers import Real
 
 import matplotlib as mpl
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
+
+from ._atomic import atomic_open
 
 __all__ = [
     "PAPER_SIZES",
@@ -401,27 +401,8 @@ def board_figure(layout: BoardLayout, title: bool = True) -> Figure:
 
 def _atomic_write(fig: Figure, path: pathlib.Path, **kwargs) -> None:
     """Save ``fig`` to a temporary file next to ``path``, then rename it over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
-    for _ in range(100):
-        tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-        try:
-            fd = os.open(tmp, flags, 0o666)
-        except FileExistsError:  # pragma: no cover - 48 random bits
-            continue
-        break
-    else:  # pragma: no cover
-        raise FileExistsError(f"could not create a temporary file next to {path}")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, **kwargs)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path) as fh:
+        fig.savefig(fh, **kwargs)
 
 
 def write_board_pdf(path: str | os.PathLike, square: float, paper: str = "A4",

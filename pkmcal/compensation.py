@@ -22,14 +22,13 @@ against commanded x-y positions. A direction without a fitter has Δ = 0.
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from pkmcal.fitting import Fitter, fitter_from_dict
+from ._atomic import atomic_write
+from .fitting import Fitter, fitter_from_dict
 
 __all__ = ["Region", "OutsideRegionError", "CompensationFileError", "Compensation",
            "FORMAT_NAME", "FORMAT_VERSION"]
@@ -296,34 +295,7 @@ class Compensation:
         except (TypeError, ValueError) as exc:
             raise type(exc)(f"cannot save compensation to {path}: not JSON-serialisable ({exc}); "
                             "the file was not changed") from exc
-        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-        # os.open applies the umask like an ordinary file creation would
-        # (tempfile would create the file readable by the owner only).
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(text)
-                fh.write("\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            raise
-        try:
-            # Make the rename itself durable; not possible on every platform.
-            dfd = os.open(path.parent if str(path.parent) else ".", os.O_RDONLY)
-        except OSError:
-            return
-        try:
-            os.fsync(dfd)
-        except OSError:
-            pass
-        finally:
-            os.close(dfd)
+        atomic_write(path, text + "\n")
 
     @classmethod
     def from_dict(cls, d: dict, *, source: str = "<dict>") -> "Compensation":

@@ -12,13 +12,13 @@ deviation of eq. 7, the correction to add to the command, is
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from ._atomic import atomic_write
 
 __all__ = ["ErrorMap", "z_error_map", "deviation_stats", "table2_frame", "TABLE2_COLUMNS"]
 
@@ -94,8 +94,8 @@ class ErrorMap:
     def save(self, path) -> None:
         """CSV with a JSON sidecar (``<path>.json``) for direction and meta; atomic."""
         path = Path(path)
-        _atomic_write(path, self.to_frame().to_csv(index=False, float_format="%.9g"))
-        _atomic_write(path.with_suffix(path.suffix + ".json"),
+        atomic_write(path, self.to_frame().to_csv(index=False, float_format="%.9g"))
+        atomic_write(path.with_suffix(path.suffix + ".json"),
                       json.dumps({"direction": self.direction, "meta": self.meta}, indent=2))
 
     @classmethod
@@ -116,21 +116,6 @@ class ErrorMap:
         return cls(head["direction"], df[["x", "y", "z"]].to_numpy(float), df["deviation"].to_numpy(float),
                    df["spread"].to_numpy(float), df["count"].to_numpy(int), df["rejected"].to_numpy(int),
                    flags, head.get("meta", {}), physical)
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _robust_keep(values: np.ndarray, k: float, floor: float) -> np.ndarray:

@@ -33,7 +33,6 @@ from __future__ import annotations
 import contextlib
 import os
 import pathlib
-import secrets
 from collections.abc import Mapping
 from typing import Any
 
@@ -45,6 +44,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from matplotlib.tri import Triangulation
+
+from ._atomic import atomic_open
 
 __all__ = [
     "PUBLICATION_RC",
@@ -164,27 +165,8 @@ def _metadata(fmt: str) -> dict[str, Any] | None:
 
 def _atomic_savefig(fig: Figure, path: pathlib.Path, fmt: str, **kwargs: Any) -> None:
     """Render ``fig`` to a temporary file next to ``path``, then rename it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
-    for _ in range(100):
-        tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-        try:
-            fd = os.open(tmp, flags, 0o666)  # mode honours the umask
-        except FileExistsError:  # pragma: no cover - 48 random bits
-            continue
-        break
-    else:  # pragma: no cover
-        raise FileExistsError(f"could not create a temporary file next to {path}")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format=fmt, **kwargs)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path) as fh:
+        fig.savefig(fh, format=fmt, **kwargs)
 
 
 def save_figure(fig: Figure, path_stem: str | os.PathLike, *,

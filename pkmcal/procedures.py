@@ -15,13 +15,13 @@ zero of the map.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from ._atomic import atomic_write
 from .drivers.base import CompensatedMachine, IndicatorError, Rig
 from .session import Session
 from .workspace import CircularGrid, cycle_plan
@@ -216,12 +216,7 @@ def _write_png(path, image, compression: int) -> None:
     ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
     if not ok:
         raise RuntimeError(f"could not encode the image for {path}")
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(buf.tobytes())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, buf.tobytes())
 
 
 def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, directions: str = "blocks",

@@ -51,7 +51,6 @@ import math
 import os
 import re
 import socket
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -59,6 +58,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ._atomic import atomic_write, fsync_dir
 
 try:
     import fcntl
@@ -177,19 +178,6 @@ def _pkmcal_version() -> str:
         return "unknown"
 
 
-def _fsync_dir(folder: Path) -> None:
-    # A rename or a new file is only durable once the directory entry is.
-    if os.name == "nt":  # pragma: no cover - directories cannot be opened on Windows
-        return
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover - some filesystems refuse fsync on directories
-        pass
-    finally:
-        os.close(fd)
-
-
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
@@ -199,21 +187,7 @@ def _write_all(fd: int, data: bytes) -> None:
 
 def _atomic_write(target: Path, data: bytes) -> None:
     """Replace ``target`` with ``data`` so that a crash leaves either the old or the new file."""
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        try:
-            _write_all(fd, data)
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(target.parent)
+    atomic_write(target, data)
 
 
 def _parse_value(text: str):
@@ -900,7 +874,7 @@ class Session:
         finally:
             os.close(fd)
         if not existed:
-            _fsync_dir(folder)
+            fsync_dir(folder)
 
     @classmethod
     def load(cls, path) -> "Session":

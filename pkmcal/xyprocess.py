@@ -22,7 +22,8 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from .errormap import ErrorMap, _atomic_write, _robust_keep
+from ._atomic import atomic_write
+from .errormap import ErrorMap, _robust_keep
 from .session import Session
 from .vision.datum import RigidTransform, unwrap_squares
 from .workspace import CircularGrid
@@ -153,7 +154,7 @@ def process_xy_session(session_path, *, intrinsics=None, square: float = 10.0, d
             executor.shutdown()
     df = pd.DataFrame(results, columns=RESULT_COLUMNS).sort_values(["cycle", "seq"]).reset_index(drop=True)
     if write:
-        _atomic_write(Path(session_path) / RESULTS_FILE, df.to_csv(index=False, float_format="%.9g"))
+        atomic_write(Path(session_path) / RESULTS_FILE, df.to_csv(index=False, float_format="%.9g"))
     return df
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..sim.camera import camera_for_world
 from ..sim.spec import MachineSpec
 from ..sim.world import SimWorld
 from .base import IndicatorError, Rig
@@ -90,8 +91,9 @@ def open_sim_rig(spec: MachineSpec | str = "paper_like", *, seed: int | None = N
     if seed is not None:
         world.spec = world.spec.replace(seed=int(seed))
         world.rng = np.random.default_rng(int(seed))
-    rig = Rig(machine=SimMachine(world), indicator=SimIndicator(world), clock=SimClock(world),
+    rig = Rig(machine=SimMachine(world), indicator=SimIndicator(world),
+              camera=camera_for_world(world, seed=world.spec.seed + 2), clock=SimClock(world),
               name=world.spec.name, info={"backend": "sim", "machine": world.spec.name,
-                                          "seed": world.spec.seed})
+                                          "seed": world.spec.seed, "camera": "sim"})
     rig.world = world  # for the oracle and ground-truth tests only
     return rig

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -771,7 +771,10 @@ class SimCamera:
         count = getattr(self.world, "move_count", None)
         if count is not None:
             return ("count", int(count))
-        return ("q", self.world._q_true)
+        q = getattr(self.world, "_q_true", None)
+        if q is not None:
+            return ("q", q)
+        return ("count", hash(tuple(np.asarray(self.world.commanded, float))))   # same place, same stop
 
     def _same_stop(self, token) -> bool:
         if self._stop is None or token[0] != self._stop[0]:

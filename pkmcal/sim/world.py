@@ -40,7 +40,7 @@ class SimWorld:
         self.rng = rng if rng is not None else np.random.default_rng(self.spec.seed)
         self.time = 0.0                       # simulated seconds
         self.outputs: dict[str, float] = {}
-        self.moves = 0                        # counts moves: devices that change per stop key on it
+        self.move_count = 0                   # counts moves: devices that change per stop key on it
         s = self.spec
         self._backlash = np.asarray(s.backlash, dtype=float)
         self.home()
@@ -55,6 +55,7 @@ class SimWorld:
         self._q_cmd = s.nominal.carriages_from_position(park)
         self._q_true = self._q_cmd - 0.5 * self._dir * self._backlash
         self._tcp = None
+        self.move_count += 1
         self.time += s.motion.home_time
 
     def move(self, commanded, speed: float | None = None) -> float:
@@ -86,7 +87,7 @@ class SimWorld:
         duration = s.motion.move_time(float(np.linalg.norm(r - self._commanded)), speed)
         self._commanded = r
         self._tcp = None
-        self.moves += 1
+        self.move_count += 1
         self.time += duration
         return duration
 

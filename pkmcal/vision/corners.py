@@ -284,13 +284,24 @@ def _x_junction_score(img: np.ndarray, pts: np.ndarray, radius: float, contrast:
 
 
 def _subpix(gray: np.ndarray, pts: np.ndarray, half_win: int, iters: int = 40) -> np.ndarray:
-    """cv2.cornerSubPix on (N, 2) points [px]; returns (N, 2) float64."""
+    """cv2.cornerSubPix on (N, 2) points [px]; returns (N, 2) float64.
+
+    A window clipped by the image edge biases cornerSubPix, so corners near the
+    edge get a smaller window (at least 3 px).
+    """
     if len(pts) == 0:
         return np.zeros((0, 2))
-    c = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 1, 2)
+    h, w = gray.shape
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    edge = np.minimum(np.minimum(pts[:, 0], w - 1 - pts[:, 0]), np.minimum(pts[:, 1], h - 1 - pts[:, 1]))
+    hw_k = np.clip(np.floor(edge - 2).astype(int), 3, int(half_win))
+    out = pts.copy()
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, iters, 0.001)
-    out = cv2.cornerSubPix(gray, c, (int(half_win), int(half_win)), (-1, -1), crit)
-    return out.reshape(-1, 2).astype(np.float64)
+    for hw in np.unique(hw_k):
+        sel = hw_k == hw
+        c = np.ascontiguousarray(pts[sel], dtype=np.float32).reshape(-1, 1, 2)
+        out[sel] = cv2.cornerSubPix(gray, c, (int(hw), int(hw)), (-1, -1), crit).reshape(-1, 2)
+    return out
 
 
 def _contrast(gray_small: np.ndarray) -> tuple[float, float]:
@@ -379,9 +390,10 @@ def _label_lattice(pts: np.ndarray, axes: np.ndarray, reproj_tol: float | None =
     lab = np.rint(labf).astype(int)
     ok = (np.abs(labf - lab).max(axis=1) < 0.3) & (np.abs(lab).max(axis=1) <= 1)
     H = None
-    radius = 1
     tol = reproj_tol if reproj_tol is not None else max(2.0, 0.03 * s)
-    for _ in range(12):
+    # Grow the labelled set: a homography fitted on the corners next to the
+    # centre extrapolates well over a few squares, and each refit reaches further.
+    for radius in (2, 4, 8, 10**6):
         Hn = _fit_h(lab[ok], pts[ok])
         if Hn is not None:
             H = Hn
@@ -390,21 +402,23 @@ def _label_lattice(pts: np.ndarray, axes: np.ndarray, reproj_tol: float | None =
             labf = (pts - pts[i0]) @ Minv.T + lab[i0]
         lab = np.rint(labf).astype(int)
         resid = np.abs(labf - lab).max(axis=1)
-        radius += 1
         near = np.abs(lab - lab[i0]).max(axis=1) <= radius
         new_ok = (resid < 0.3) & near
         if H is not None:
             err = np.hypot(*(_apply_h(H, lab) - pts).T)
             new_ok &= err < max(tol * 3, 0.08 * s)
-        if np.array_equal(new_ok, ok) and radius > 2 and near.all():
-            break
+        done = near.all()
         ok = new_ok
+        if done:
+            break
     if H is None:
         raise DetectionFailure("too_few_corners", f"{int(ok.sum())} corners are consistent with a lattice "
                                "(need 4 not on one line); bring more of the board into view")
     for _ in range(3):
         err = np.hypot(*(_apply_h(H, lab) - pts).T)
         good = ok & (err < tol)
+        if _ > 0 and np.array_equal(good, ok):
+            break
         # Two candidates on one label: keep the one that fits best.
         order = np.argsort(err)
         seen = set()
@@ -506,7 +520,8 @@ def detect_corners_opencv(led_image, *, image_axes: str = "x+y-", border: int = 
     h, w = gray.shape
     step = coarse_step or _coarse_step(gray.shape)
     ws, hs = w // step, h // step
-    small = cv2.resize(gray, (ws, hs), interpolation=cv2.INTER_AREA)
+    # An exact integer factor takes OpenCV's fast INTER_AREA path (4x faster).
+    small = cv2.resize(gray[:hs * step, :ws * step], (ws, hs), interpolation=cv2.INTER_AREA)
     lo, hi = _contrast(small)
     contrast = hi - lo
     if contrast < 8:
@@ -542,9 +557,8 @@ def detect_corners_opencv(led_image, *, image_axes: str = "x+y-", border: int = 
     if n_cand == 0:
         raise DetectionFailure("no_board", "saddle points were found but none looks like a chessboard "
                                "X-junction; check the board is in view, lit and in focus")
-    sx, sy = w / ws, h / hs
-    pts = np.stack([(cs[:, 0] + 0.5) * sx - 0.5, (cs[:, 1] + 0.5) * sy - 0.5], axis=1)
-    spacing = s_small * 0.5 * (sx + sy)
+    pts = (cs + 0.5) * step - 0.5
+    spacing = s_small * step
     hw = subpix_half_window or int(np.clip(0.12 * spacing, 5, 24))
     pts = _subpix(gray, pts, hw)
     pts = _dedupe(pts, 0.2 * spacing)
