@@ -15,9 +15,12 @@ zero of the map.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -131,14 +134,17 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
         for phase, cycle, direction, seq, point in tqdm(todo, disable=not progress, desc=f"{kind} scan",
                                                          unit="pt"):
             p = points[point]
-            machine.move_to(p + up)
-            machine.move_to(p, speed=s.feed_speed)
-            machine.wait_until_stopped()
+            # The datum is always touched without compensation: it is the zero of
+            # the machine frame, the same one the calibration scan was referenced to.
+            m = rig.machine if phase == "datum" else machine
+            m.move_to(p + up)
+            m.move_to(p, speed=s.feed_speed)
+            m.wait_until_stopped()
             reading = _read(rig, s, point, p)
             session.append({"phase": phase, "cycle": cycle, "direction": direction, "seq": seq, "point": point,
                             "x": p[0], "y": p[1], "z": p[2], "reading": reading, "t_sim": rig.clock.now(),
                             "t_wall": time.time()})
-            machine.move_to(p + up)
+            m.move_to(p + up)
     except BaseException:
         session.update_info(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
         session.close()
@@ -292,12 +298,18 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
 
 
 def _comp_name(comp):
+    """How a session names the compensation it ran with: schemes and a hash of the fit,
+    so that resuming with another compensation is refused."""
     if comp is None:
         return None
     name = getattr(comp, "name", None)
-    if name is None and hasattr(comp, "meta"):
-        name = "+".join(f"{d}:{comp.meta.get(d + '_scheme')}" for d in "xyz" if comp.meta.get(d + "_scheme"))
-    return name or type(comp).__name__
+    if name is None and hasattr(comp, "fitters"):
+        name = "+".join(f"{d}:{f.name}" for d, f in comp.fitters.items() if f is not None) or "identity"
+    out = {"name": name or type(comp).__name__}
+    if hasattr(comp, "to_dict"):
+        text = json.dumps(comp.to_dict(), sort_keys=True, default=str)
+        out["sha256"] = hashlib.sha256(text.encode()).hexdigest()
+    return out
 
 
 def _grab(rig: Rig, point: int, p: np.ndarray, which: str) -> np.ndarray:

@@ -321,7 +321,7 @@ def test_oracle_verification_is_the_noise_floor(calibrated):
     oracle = verify_z(c["rig"], OracleCompensation(c["rig"].world), c["verify"], c["folder"] / "v_oracle",
                       settings=c["settings"], progress=False)
     assert oracle.stats()["mean_abs"] < 0.01
-    assert Session.load(c["folder"] / "v_oracle").metadata["identity"]["compensation"] == "oracle"
+    assert Session.load(c["folder"] / "v_oracle").metadata["identity"]["compensation"]["name"] == "oracle"
 
 
 def test_resume_with_another_compensation_is_refused(calibrated, tmp_path):

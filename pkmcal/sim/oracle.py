@@ -30,19 +30,28 @@ class OracleCompensation:
         the z protocol feeds down onto the table, so (-1, -1, -1).
     tol : float
         Convergence tolerance of the fixed-point inversion [mm].
+    datum : (3,) floats or None
+        The z datum of the protocol: the uncompensated touch at this point is
+        z = 0 of the machine frame (the z scan's datum, the grid centre). None:
+        z is the true height above the table.
     """
 
     name = "oracle"
 
-    def __init__(self, world: SimWorld, directions=(-1.0, -1.0, -1.0), tol: float = 1e-10):
+    def __init__(self, world: SimWorld, directions=(-1.0, -1.0, -1.0), tol: float = 1e-10,
+                 datum=(0.0, 0.0, 0.0)):
         self.world = world
         self.directions = tuple(float(d) for d in directions)
         self.tol = tol
+        self._z0 = 0.0
+        if datum is not None:
+            d = np.asarray(datum, dtype=float).reshape(1, 3)
+            self._z0 = float(self.physical_from_command(d)[0, 2] - d[0, 2])
 
     def physical_from_command(self, commanded) -> np.ndarray:
-        """(N, 3) commands -> (N, 3) physical positions, z above the table [mm]."""
+        """(N, 3) commands -> (N, 3) physical positions [mm], z in the datum's frame."""
         p = self.world.true_position_map(commanded, self.directions)
-        p[:, 2] -= self.world.table_height(p[:, :2]) - self.world.spec.table.z
+        p[:, 2] -= self.world.table_height(p[:, :2]) - self.world.spec.table.z + self._z0
         return p
 
     def command_from_physical(self, targets, *, extrapolate: bool = True) -> np.ndarray:

@@ -90,35 +90,47 @@ def _noise_level(gray: np.ndarray) -> float:
 
 
 def _find_spot(gray: np.ndarray, border: int) -> _Coarse:
-    """Where the spot is, roughly; the failures that do not need a fit."""
+    """Where the spot is, roughly; the failures that do not need a fit.
+
+    The laser image also shows the board, dimly, under the room light. A
+    morphological top-hat of the downscaled image (image minus its opening by a
+    few coarse pixels) removes that background, which varies only on the scale
+    of the squares, and leaves the spot: a spot on a black square, ten times
+    dimmer than on white, is found as surely as one on white.
+    """
     h, w = gray.shape
     step = _coarse_step(gray.shape)
     ws, hs = w // step, h // step
     small = cv2.resize(gray[:hs * step, :ws * step], (ws, hs), interpolation=cv2.INTER_AREA)
-    hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel()
-    bg = float(np.searchsorted(np.cumsum(hist), 0.5 * hist.sum()))
-    _, smax, _, (sx, sy) = cv2.minMaxLoc(small)
+    opened = cv2.morphologyEx(small, cv2.MORPH_OPEN, np.ones((7, 7), np.uint8))
+    top = cv2.subtract(small, opened)
+    _, tmax, _, (sx, sy) = cv2.minMaxLoc(top)
+    hist = cv2.calcHist([top], [0], None, [256], [0, 256]).ravel()
+    cdf = np.cumsum(hist) / hist.sum()
+    # Robust spread of the top-hat background: its 90th percentile.
+    t90 = float(np.searchsorted(cdf, 0.9))
     noise = _noise_level(gray)
-    # Full-resolution peak near the coarse one, on a 3x3 mean (one hot pixel is not a spot).
+    bg = float(opened[sy, sx])
     x0, x1 = max(sx * step - step, 0), min((sx + 2) * step, w)
     y0, y1 = max(sy * step - step, 0), min((sy + 2) * step, h)
     win = cv2.blur(gray[y0:y1, x0:x1], (3, 3))
     _, pmax, _, (px, py) = cv2.minMaxLoc(win)
     peak_xy = np.array([px + x0, py + y0])
-    if pmax - bg < max(12.0, 10.0 * noise) or smax - bg < max(4.0, 3.0 * noise):
-        raise DetectionFailure("spot_not_found", f"no laser spot in the laser image: brightest area "
-                               f"{pmax:.0f} DN over a background of {bg:.0f} DN (noise {noise:.1f} DN); "
-                               "check that the laser is on, the LEDs off, and the spot inside the view")
-    # The spot's extent from the coarse image: the connected region above 20 % of the peak.
-    level = bg + 0.2 * (smax - bg)
-    mask = (small > level).astype(np.uint8)
+    if tmax < max(5.0, 4.0 * t90 + 2.0) or pmax - bg < max(8.0, 5.0 * noise):
+        raise DetectionFailure("spot_not_found", f"no laser spot in the laser image: the brightest local "
+                               f"bump is {pmax - bg:.0f} DN over its background of {bg:.0f} DN (pixel noise "
+                               f"{noise:.1f} DN); check that the laser is on, the LEDs off, and the spot "
+                               "inside the view")
+    # The spot's extent: the connected region of the top-hat above 20 % of its peak.
+    mask = (top > 0.2 * tmax).astype(np.uint8)
     _, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     comp = lab[sy, sx]
     bx, by, bw, bh, _ = stats[comp]
     fx0, fy0 = bx * step, by * step
     fx1, fy1 = (bx + bw) * step - 1, (by + bh) * step - 1
-    m = border + step
-    if fx0 < m or fy0 < m or fx1 > (ws * step - 1) - m or fy1 > (hs * step - 1) - m:
+    m = border
+    if fx0 < m or fy0 < m or fx1 > (ws * step - 1) - m or fy1 > (hs * step - 1) - m \
+            or bx == 0 or by == 0 or bx + bw == ws or by + bh == hs:
         raise DetectionFailure("spot_outside_view", f"the laser spot (peak at x={peak_xy[0]}, y={peak_xy[1]} px, "
                                f"extent x {fx0}-{fx1}, y {fy0}-{fy1} px) touches the image border; the spot "
                                "must be fully in view: centre the camera on the laser or move the point inwards")
@@ -204,6 +216,40 @@ def _white_level(led: np.ndarray, step: int, pts: np.ndarray) -> np.ndarray:
     return np.maximum(v, 1.0)
 
 
+def _reflectance_roi(led: np.ndarray, step: int, x0: int, x1: int, y0: int, y1: int,
+                     snap_radius: int) -> np.ndarray | None:
+    """Relative reflectance (about 1 on white) over an ROI of the LED image, denoised.
+
+    The LED image's noise would enter the spot model through R; inside a
+    square the reflectance is flat, so the pixels farther than ``snap_radius``
+    from a black/white boundary get their class's mean, and only the edge band
+    keeps its measured (sub-pixel) values. None when the ROI holds one colour.
+    """
+    roi = led[y0:y1, x0:x1].astype(np.float64)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    white = _white_level(led, step, np.stack([xx.ravel(), yy.ravel()], axis=1)).reshape(roi.shape)
+    R = roi / white
+    lo, hi = np.percentile(R, [5, 95])
+    if hi - lo < 0.1:
+        return None
+    t = 0.5 * (lo + hi)
+    for _ in range(3):
+        m = R > t
+        if m.all() or not m.any():
+            return None
+        t = 0.5 * (R[m].mean() + R[~m].mean())
+    is_white = (R > t).astype(np.uint8)
+    if snap_radius > 0:
+        k = np.ones((2 * snap_radius + 1, 2 * snap_radius + 1), np.uint8)
+        wi = cv2.erode(is_white, k, borderType=cv2.BORDER_REPLICATE) > 0
+        bi = cv2.erode(1 - is_white, k, borderType=cv2.BORDER_REPLICATE) > 0
+        if wi.any():
+            R[wi] = R[wi].mean()
+        if bi.any():
+            R[bi] = R[bi].mean()
+    return R
+
+
 def _fit_gauss(x, y, z, R, c_init, sigma_init, bg_init, iters=15):
     """Levenberg-Marquardt fit of z = c0 + c1 R + G (alpha + beta R), G an elliptical Gaussian.
 
@@ -279,7 +325,7 @@ def _fit_gauss(x, y, z, R, c_init, sigma_init, bg_init, iters=15):
 
 
 def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250, border: int = 12,
-                         max_fit_px: int = 6000) -> Spot:
+                         max_fit_px: int = 6000, snap_radius: int = 3) -> Spot:
     """Unbiased spot centre: a reflectance-normalised, saturation-aware Gaussian fit.
 
     1. The spot is found on a downscaled image; its region of interest (about
@@ -311,6 +357,10 @@ def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250
     max_fit_px : int
         The fit uses a regular subsample of the region with at most about this
         many pixels (speed).
+    snap_radius : int
+        LED pixels farther than this from a black/white boundary take their
+        square's mean reflectance (removes the LED image's noise from the
+        model); about 2.5 x the blur sigma + 1 [px]; 0 keeps the raw values.
 
     Returns
     -------
@@ -347,12 +397,9 @@ def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250
     area = float(np.count_nonzero(full_roi > half))
     R = None
     if led is not None:
-        ledv = led[y0 + oy:y1:sub, x0 + ox:x1:sub].astype(np.float64).ravel()
-        R = ledv / _white_level(led, co.step, np.stack([x, y], axis=1))
-        # One reflectance across the region: the extra terms would be degenerate.
-        lo_r, hi_r = np.percentile(R, [5, 95])
-        if hi_r - lo_r < 0.1:
-            R = None
+        R2 = _reflectance_roi(led, co.step, x0, x1, y0, y1, snap_radius)
+        if R2 is not None:
+            R = R2[oy::sub, ox::sub].ravel()
     keep = ~sat_mask
     xc, yc = float(co.peak_xy[0]), float(co.peak_xy[1])
     # The fallback centroid doubles as the fit's start.
