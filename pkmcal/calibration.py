@@ -19,7 +19,7 @@ from .session import Session
 from .workspace import CircularGrid
 
 __all__ = ["load_z_map", "fit_map", "z_compensation", "region_of", "verify_z", "table2_rows", "fit_xy",
-           "xyz_compensation"]
+           "xyz_compensation", "load_xy_maps", "verify_xy"]
 
 
 def load_z_map(session_path, **kwargs) -> ErrorMap:
@@ -151,3 +151,58 @@ def xyz_compensation(emap_x: ErrorMap, emap_y: ErrorMap, emap_z: ErrorMap | None
             "xy_session": emap_x.meta.get("session"),
             "z_session": emap_z.meta.get("session") if emap_z is not None else None}
     return Compensation(x=fx, y=fy, z=fz, region=region_of(emap_x), meta=meta)
+
+
+def load_xy_maps(session_path, *, square: float = 10.0, intrinsics=None, detector: str = "opencv",
+                 locator: str = "weighted", image_axes: str = "x+y-", reprocess: bool = False, executor=None,
+                 exclude=(), progress: bool = True):
+    """Process (or re-read) an x-y session and build its Delta x^d and Delta y^d maps.
+
+    The image processing results are kept in the session (``xy_results.csv``);
+    they are reused unless ``reprocess=True``. ``exclude`` lists grid points
+    the user flagged in the image review: they are left out of the maps.
+
+    Returns
+    -------
+    (ErrorMap x, ErrorMap y, RigidTransform board -> machine)
+    """
+    from .xyprocess import RESULTS_FILE, load_xy_results, process_xy_session, xy_error_maps
+
+    session = Session.load(session_path)
+    grid = session_grid(session)
+    if reprocess or not (Path(session_path) / RESULTS_FILE).is_file():
+        results = process_xy_session(session_path, intrinsics=intrinsics, square=square, detector=detector,
+                                     locator=locator, image_axes=image_axes, executor=executor,
+                                     progress=progress)
+    else:
+        results = load_xy_results(session_path)
+    meta = {"session": str(Path(session_path)), "kind": session.metadata.get("kind"),
+            "measurement_time_s": session.metadata.get("info", {}).get("measurement_time_s"),
+            "detector": detector, "locator": locator}
+    return xy_error_maps(results, grid, square=square, exclude=exclude, meta=meta)
+
+
+def verify_xy(rig, compensation, grid: CircularGrid, session_path, *, cycles: int = 1, square: float = 10.0,
+              intrinsics=None, detector: str = "opencv", locator: str = "weighted", image_axes: str = "x+y-",
+              keep_images: bool = True, executor=None, resume: bool = False, progress: bool = True):
+    """Re-measure x and y on ``grid`` with ``compensation`` applied and process the images.
+
+    ``keep_images=False`` deletes the PNG files once they are processed (the
+    records and the results table stay): a 2.5 mm verification grid is 8161
+    image pairs, about 5 GB.
+
+    Returns
+    -------
+    (ErrorMap x, ErrorMap y, RigidTransform)
+    """
+    import shutil
+
+    from .procedures import run_xy_scan
+
+    run_xy_scan(rig, session_path, grid, cycles=cycles, directions="alternate", compensation=compensation,
+                resume=resume, progress=progress, kind="xy-verification")
+    maps = load_xy_maps(session_path, square=square, intrinsics=intrinsics, detector=detector, locator=locator,
+                        image_axes=image_axes, reprocess=True, executor=executor, progress=progress)
+    if not keep_images:
+        shutil.rmtree(Path(session_path) / "images", ignore_errors=True)
+    return maps

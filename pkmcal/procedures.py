@@ -114,6 +114,7 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
     s = settings or ZScanSettings()
     if rig.indicator is None:
         raise ValueError("the rig has no indicator; the z scan needs one")
+    rig.check_grid(grid)
     plan = z_plan(grid, cycles, directions, s.datum_touches)
     identity = {"procedure": "z-scan", "grid": grid.to_dict(), "points": grid.size, "cycles": int(cycles),
                 "directions": directions, "settings": s.to_dict(), "machine": rig.name,
@@ -249,6 +250,7 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
     s = settings or XYScanSettings()
     if rig.camera is None:
         raise ValueError("the rig has no camera; the x-y scan needs one")
+    rig.check_grid(grid)
     plan = xy_plan(grid, cycles, directions)
     active = compensation if compensation is not None else z_compensation
     identity = {"procedure": "xy-scan", "grid": grid.to_dict(), "points": grid.size, "cycles": int(cycles),

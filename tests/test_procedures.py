@@ -335,3 +335,53 @@ def test_resume_with_another_compensation_is_refused(calibrated, tmp_path):
         run_z_scan(rig, tmp_path / "v", GRID, cycles=1, settings=SETTINGS, compensation=c["cubic"],
                    resume=True, progress=False, kind="z-verification")
     assert info.value.field == "identity.compensation"
+
+
+def test_grid_that_does_not_fit_the_workspace_is_refused_before_anything_is_written(tmp_path):
+    from pkmcal.drivers import open_sim_rig
+    from pkmcal.procedures import run_z_scan
+    from pkmcal.workspace import CircularGrid
+
+    rig = open_sim_rig("paper_like")
+    t0 = rig.clock.now()
+    with pytest.raises(ValueError, match=r"does not fit the workspace.*grid point \d+ .*radius of at most 127.49"):
+        run_z_scan(rig, tmp_path / "s", CircularGrid(140.0, 20.0), cycles=1, progress=False)
+    assert not (tmp_path / "s").exists()
+    assert rig.clock.now() == t0  # nothing moved
+
+
+def test_resume_with_a_refitted_compensation_of_the_same_scheme_is_refused(tmp_path):
+    """Two cubic fits of different data carry different hashes, so a verification
+    session cannot silently continue with another calibration."""
+    from pkmcal.compensation import Compensation, Region
+    from pkmcal.drivers import open_sim_rig
+    from pkmcal.fitting import PolynomialFitter
+    from pkmcal.procedures import run_z_scan
+    from pkmcal.workspace import CircularGrid
+
+    xy = CircularGrid(PAPER_RADIUS, 20.0).points[:, :2]
+    comp = [Compensation(z=PolynomialFitter(3).fit(xy, k * 1e-3 * xy[:, 0]), region=Region((0.0, 0.0), PAPER_RADIUS))
+            for k in (1.0, 2.0)]
+    grid = CircularGrid(PAPER_RADIUS, 40.0)
+    rig = open_sim_rig("paper_like")
+
+    class Stop(Exception):
+        pass
+
+    calls = {"n": 0}
+    real = rig.indicator.read
+
+    def flaky():
+        calls["n"] += 1
+        if calls["n"] == 8:
+            raise Stop()
+        return real()
+
+    rig.indicator.read = flaky
+    with pytest.raises(Stop):
+        run_z_scan(rig, tmp_path / "v", grid, cycles=1, compensation=comp[0], progress=False)
+    rig.indicator.read = real
+    with pytest.raises(SessionMismatchError, match="compensation"):
+        run_z_scan(rig, tmp_path / "v", grid, cycles=1, compensation=comp[1], resume=True, progress=False)
+    run_z_scan(rig, tmp_path / "v", grid, cycles=1, compensation=comp[0], resume=True, progress=False)
+    assert Session.load(tmp_path / "v").metadata["finished"]

@@ -94,6 +94,9 @@ class Rig:
     camera : Camera or None
     clock : Clock
         Measurement time: simulated seconds on the simulator, real ones on hardware.
+    workspace_radius : float or None
+        Radius of the machine's circular workspace base [mm]: procedures refuse
+        a grid that does not fit in it before anything is moved or written.
     name : str
         Identifies the machine in session metadata.
     info : dict
@@ -104,8 +107,23 @@ class Rig:
     indicator: Indicator | None = None
     camera: Camera | None = None
     clock: Clock = field(default_factory=WallClock)
+    workspace_radius: float | None = None
     name: str = "machine"
     info: dict[str, Any] = field(default_factory=dict)
+
+    def check_grid(self, grid) -> None:
+        """Raise ValueError if a grid point lies outside the workspace circle."""
+        if self.workspace_radius is None:
+            return
+        pts = grid.points
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        bad = np.flatnonzero(r > self.workspace_radius + 1e-9)
+        if bad.size:
+            i = int(bad[np.argmax(r[bad])])
+            raise ValueError(
+                f"the grid does not fit the workspace of '{self.name}': {bad.size} point(s) lie outside its "
+                f"radius {self.workspace_radius} mm, e.g. grid point {i} ({pts[i, 0]:.3f}, {pts[i, 1]:.3f}) at "
+                f"{r[i]:.3f} mm from the centre. Use a grid radius of at most {self.workspace_radius} mm.")
 
     def close(self) -> None:
         for dev in (self.machine, self.indicator, self.camera):

@@ -93,6 +93,7 @@ def open_sim_rig(spec: MachineSpec | str = "paper_like", *, seed: int | None = N
         world.rng = np.random.default_rng(int(seed))
     rig = Rig(machine=SimMachine(world), indicator=SimIndicator(world),
               camera=camera_for_world(world, seed=world.spec.seed + 2), clock=SimClock(world),
+              workspace_radius=world.spec.workspace_radius,
               name=world.spec.name, info={"backend": "sim", "machine": world.spec.name,
                                           "seed": world.spec.seed, "camera": "sim"})
     rig.world = world  # for the oracle and ground-truth tests only
