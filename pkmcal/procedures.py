@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -220,7 +221,9 @@ def xy_plan(grid: CircularGrid, cycles: int, directions: str) -> list[tuple]:
 def _write_png(path, image, compression: int) -> None:
     import cv2
 
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
+    # Huffman-only: the images are sensor-noisy, so deflate's matching gains little and costs time.
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression),
+                                           cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
     if not ok:
         raise RuntimeError(f"could not encode the image for {path}")
     atomic_write(path, buf.tobytes())
@@ -267,6 +270,21 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
     points = grid.points
     root = Path(session.path)
     t_start = rig.clock.now()
+    # PNG encoding runs in threads (OpenCV releases the GIL) while the machine
+    # moves to the next point; a record is appended only once both of its
+    # files are complete, so the session never names a half-written image.
+    writer = ThreadPoolExecutor(max_workers=2)
+    pending = None
+
+    def flush():
+        nonlocal pending
+        if pending is not None:
+            futures, row = pending
+            pending = None
+            for f in futures:
+                f.result()
+            session.append(row)
+
     try:
         if todo:
             machine.home()
@@ -282,18 +300,26 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
             machine.set_output(s.led_output, 1.0)
             led = _grab(rig, point, p, "LED")
             machine.set_output(s.led_output, 0.0)
+            flush()
             folder = root / "images" / f"c{cycle:02d}"
             folder.mkdir(parents=True, exist_ok=True)
             names = (f"images/c{cycle:02d}/p{point:05d}_laser.png", f"images/c{cycle:02d}/p{point:05d}_led.png")
-            _write_png(root / names[0], laser, s.png_compression)
-            _write_png(root / names[1], led, s.png_compression)
-            session.append({"phase": phase, "cycle": cycle, "direction": direction, "seq": seq, "point": point,
-                            "x": p[0], "y": p[1], "z": p[2], "laser_png": names[0], "led_png": names[1],
-                            "t_sim": rig.clock.now(), "t_wall": time.time()})
+            futures = [writer.submit(_write_png, root / n, img, s.png_compression)
+                       for n, img in zip(names, (laser, led))]
+            pending = (futures, {"phase": phase, "cycle": cycle, "direction": direction, "seq": seq,
+                                 "point": point, "x": p[0], "y": p[1], "z": p[2], "laser_png": names[0],
+                                 "led_png": names[1], "t_sim": rig.clock.now(), "t_wall": time.time()})
+        flush()
     except BaseException:
+        try:
+            flush()
+        except Exception:
+            pass  # the images of the last stop did not make it: that stop is taken again on resume
+        writer.shutdown()
         session.update_info(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
         session.close()
         raise
+    writer.shutdown()
     session.finish(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
     session.close()
     return session
