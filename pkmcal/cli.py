@@ -13,7 +13,8 @@ def _demo(args) -> int:
 
     protocol = "paper" if args.paper else "quick" if args.quick else "default"
     result = run_demo(args.out, machine=args.machine, protocol=protocol, spacing=args.spacing,
-                      cycles=args.cycles, seed=args.seed, resume=args.resume, progress=not args.no_progress)
+                      cycles=args.cycles, seed=args.seed, xy=not args.no_xy, keep_images=args.keep_images,
+                      resume=args.resume, progress=not args.no_progress)
     print(f"results written to {result.out}/ (read summary.md first)")
     t = result.table2
     for _, r in t.iterrows():
@@ -70,7 +71,7 @@ def add_board_parser(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="pkmcal", description="Modeless calibration of linear-delta machines.")
     sub = ap.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="calibrate the simulated machine in z end to end and write a results folder")
+    d = sub.add_parser("demo", help="calibrate the simulated machine in z, x and y end to end and write a results folder")
     d.add_argument("--out", default="pkmcal-demo", help="results folder (default: ./pkmcal-demo)")
     d.add_argument("--machine", default="paper_like", help="preset name or machine TOML file (default: paper_like)")
     g = d.add_mutually_exclusive_group()
@@ -79,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--spacing", type=float, help="calibration grid spacing [mm] (verification: half of it)")
     d.add_argument("--cycles", type=int, help="number of measurement cycles")
     d.add_argument("--seed", type=int, help="noise seed (default: the machine's)")
+    d.add_argument("--no-xy", action="store_true", help="z calibration only (no camera-laser x-y step)")
+    d.add_argument("--keep-images", action="store_true",
+                   help="keep the verification runs' images (about 0.5 MB a point; the calibration scan's are kept)")
     d.add_argument("--resume", action="store_true", help="continue the sessions of an interrupted run in --out")
     d.add_argument("--no-progress", action="store_true", help="no progress bars")
     d.set_defaults(func=_demo)

@@ -1,12 +1,15 @@
-"""The demo: calibrate a simulated machine in z end to end and write a results folder.
+"""The demo: calibrate a simulated machine in z, x and y end to end and write a results folder.
 
 ``pkmcal demo --out DIR`` calls :func:`run_demo`. The folder holds:
 
-- ``summary.md``: read this first (Table II beside the paper's, times, figures);
-- ``table2.csv``: Table II as a tidy table (direction, stage, scheme, mean_abs, max_abs, points);
-- ``figure_6_z.pdf|png``, ``figure_7_z.pdf|png``: the z panels of Figures 6 and 7;
-- ``compensation_<scheme>.json``: the fitted compensations, usable with ``Compensation.load``;
-- ``sessions/``: the raw sessions (calibration scan and one verification run per scheme).
+- ``summary.md``: read this first (Table II beside the paper's, Table I's times, figures);
+- ``table2.csv``: Table II as a tidy table (direction, stage, scheme, mean_abs, max_abs, points,
+  ratio_to_oracle);
+- ``figure_6_z``, ``figure_7_z``, ``figure_6_xy``, ``figure_7_xy`` (PDF and PNG): Figures 6 and 7,
+  the digital-indicator (z) and camera-laser (x, y) panels;
+- ``compensation_<scheme>.json``: the fitted compensations (eq. 11), usable with ``Compensation.load``;
+- ``camera_intrinsics.json``: the camera calibration used for the x-y images;
+- ``sessions/``: the raw sessions (calibration scans and one verification run per scheme).
 """
 
 from __future__ import annotations
@@ -18,30 +21,40 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .calibration import fit_map, load_z_map, region_of, table2_rows, verify_z
+from .calibration import (fit_map, load_xy_maps, load_z_map, region_of, table2_rows, verify_xy, verify_z,
+                          xyz_compensation)
 from .compensation import Compensation
 from .drivers.sim import open_sim_rig
 from .errormap import table2_frame
 from .plots import figure_6, figure_7, publication_style, save_figure
-from .procedures import ZScanSettings, run_z_scan
+from .procedures import ZScanSettings, run_xy_scan, run_z_scan
 from .sim.oracle import OracleCompensation
 from .workspace import CircularGrid
 
-__all__ = ["PROTOCOLS", "DEFAULT_SCHEMES", "PAPER_TABLE2", "run_demo", "DemoResult"]
+__all__ = ["PROTOCOLS", "DEFAULT_SCHEMES", "PAPER_TABLE2", "PAPER_TABLE1", "run_demo", "DemoResult"]
 
 PROTOCOLS = {
-    # coarse grid, one cycle: CI and a first look (well under a minute)
-    "quick": {"spacing": 20.0, "cycles": 1, "directions": "alternate", "verify_spacing": 10.0, "datum_touches": 5},
+    # coarse grids, one cycle: CI and a first look
+    "quick": {"spacing": 20.0, "cycles": 1, "directions": "alternate", "verify_spacing": 10.0, "datum_touches": 5,
+              "xy_spacing": 20.0, "xy_cycles": 1, "xy_verify_spacing": 15.0},
     # a few minutes: 10 mm grid, forward + reverse, verified on 5 mm
-    "default": {"spacing": 10.0, "cycles": 2, "directions": "alternate", "verify_spacing": 5.0, "datum_touches": 10},
+    "default": {"spacing": 10.0, "cycles": 2, "directions": "alternate", "verify_spacing": 5.0, "datum_touches": 10,
+                "xy_spacing": 10.0, "xy_cycles": 2, "xy_verify_spacing": 5.0},
     # the paper's: 5 mm grid (2053 points), 3 forward + 3 reverse cycles, verified on 2.5 mm (8161 points)
-    "paper": {"spacing": 5.0, "cycles": 6, "directions": "blocks", "verify_spacing": 2.5, "datum_touches": 10},
+    "paper": {"spacing": 5.0, "cycles": 6, "directions": "blocks", "verify_spacing": 2.5, "datum_touches": 10,
+              "xy_spacing": 5.0, "xy_cycles": 6, "xy_verify_spacing": 2.5},
 }
 DEFAULT_SCHEMES = ("cubic", "bicubic", "bilinear")
 
-# The paper's Table II, digital indicator column [mm], and Table I's z time per cycle.
-PAPER_TABLE2 = {("z", "before"): (0.778, 2.008), ("z", "after"): (0.005, 0.059)}
-PAPER_Z_CYCLE_MIN = 61.0
+# The paper's Table II [mm]: (direction, stage) -> (mean abs, max abs); digital indicator and
+# camera-laser columns (the engraving column comes with the engraving verification).
+PAPER_TABLE2 = {("z", "before"): (0.778, 2.008), ("z", "after"): (0.005, 0.059),
+                ("x", "before"): (0.665, 2.732), ("x", "after"): (0.087, 0.706),
+                ("y", "before"): (0.644, 2.737), ("y", "after"): (0.062, 0.353)}
+# The paper's Table I, for one cycle of 2053 points.
+PAPER_TABLE1 = {"z_measurement_min": 61.0, "xy_measurement_min": 58.0, "image_processing_min": 23.0,
+                "corner_detection_s_per_point": 0.531, "laser_localisation_s_per_point": 0.129}
+PAPER_Z_CYCLE_MIN = PAPER_TABLE1["z_measurement_min"]
 
 
 @dataclass
@@ -54,10 +67,21 @@ class DemoResult:
     timings: dict = field(default_factory=dict)
 
 
+def _camera_intrinsics(rig, out: Path, seed: int):
+    """Calibrate the simulated camera from views of a small chessboard, as an operator would."""
+    from .vision.intrinsics import calibrate_camera, render_calibration_views
+
+    views = render_calibration_views(rig.camera.spec, n_views=15, pattern_size=(9, 6), square=3.0,
+                                     rng=np.random.default_rng(seed))
+    intr = calibrate_camera(views, pattern_size=(9, 6), square=3.0)
+    intr.save(out / "camera_intrinsics.json")
+    return intr
+
+
 def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: float | None = None,
-             cycles: int | None = None, schemes=DEFAULT_SCHEMES, seed: int | None = None,
-             resume: bool = False, progress: bool = True) -> DemoResult:
-    """Calibrate a simulated machine in z and verify it; write the results folder.
+             cycles: int | None = None, schemes=DEFAULT_SCHEMES, seed: int | None = None, xy: bool = True,
+             keep_images: bool = False, resume: bool = False, progress: bool = True) -> DemoResult:
+    """Calibrate a simulated machine (z, then x and y) and verify it; write the results folder.
 
     Parameters
     ----------
@@ -68,9 +92,13 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
         Preset name or TOML file.
     protocol : {"quick", "default", "paper"}
     spacing, cycles : optional overrides of the protocol's calibration grid
-        spacing [mm] and cycle count; the verification grid is half the spacing.
+        spacing [mm] and cycle count (z and x-y); verification grids are half the spacing.
     schemes : sequence of str
         Fitting schemes to compare (each is verified on its own run), plus the oracle.
+    xy : bool
+        Also run the camera-laser x-y calibration (needs a camera on the rig).
+    keep_images : bool
+        Keep the verification runs' images (the calibration scan's are always kept).
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
@@ -78,11 +106,12 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
     if spacing is not None:
         if not spacing > 0:
             raise ValueError(f"--spacing must be a positive number of mm, got {spacing}")
-        p["spacing"], p["verify_spacing"] = float(spacing), float(spacing) / 2
+        p["spacing"] = p["xy_spacing"] = float(spacing)
+        p["verify_spacing"] = p["xy_verify_spacing"] = float(spacing) / 2
     if cycles is not None:
         if int(cycles) != cycles or cycles < 1:
             raise ValueError(f"--cycles must be a whole number >= 1, got {cycles}")
-        p["cycles"] = int(cycles)
+        p["cycles"] = p["xy_cycles"] = int(cycles)
     out = Path(out)
     if (out / "sessions").exists() and not resume:
         raise FileExistsError(f"results folder '{out}' already holds a demo run; choose another --out, "
@@ -90,69 +119,122 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
     t0 = time.perf_counter()
     rig = open_sim_rig(machine, seed=seed)
     spec = rig.world.spec
+    xy = xy and rig.camera is not None
     settings = ZScanSettings(datum_touches=p["datum_touches"])
     grid = CircularGrid(spec.workspace_radius, p["spacing"])
     fine = CircularGrid(spec.workspace_radius, p["verify_spacing"])
     sessions = out / "sessions"
-    z_path = sessions / "z"
-    run_z_scan(rig, z_path, grid, cycles=p["cycles"], directions=p["directions"], settings=settings,
-               resume=resume, progress=progress)
-    emap = load_z_map(z_path)
-    t_scan = time.perf_counter()
-
-    rows = [table2_rows(emap, "before", "none")]
     files: list[Path] = []
-    comps: dict[str, object] = {}
-    fitted_at_grid = {}
-    for name in schemes:
-        fitter = fit_map(emap, name)
-        comp = Compensation(z=fitter, region=region_of(emap), meta={"z_scheme": name, "z_session": str(z_path)})
-        comp.save(out / f"compensation_{name}.json")
-        files.append(out / f"compensation_{name}.json")
-        comps[name] = comp
-        fitted_at_grid[name] = fitter.predict(emap.points[:, :2])
-    comps["oracle"] = OracleCompensation(rig.world)
-    t_fit = time.perf_counter()
+    timings: dict[str, float] = {}
 
-    after = {}
+    # ---- z: scan, fit, verify (section 2.1)
+    run_z_scan(rig, sessions / "z", grid, cycles=p["cycles"], directions=p["directions"], settings=settings,
+               resume=resume, progress=progress)
+    emap = load_z_map(sessions / "z")
+    rows = [table2_rows(emap, "before", "none")]
+    zfit = {name: fit_map(emap, name) for name in schemes}
+    zcomps: dict[str, object] = {name: Compensation(z=f, region=region_of(emap), meta={"z_scheme": name})
+                                 for name, f in zfit.items()}
+    zcomps["oracle"] = OracleCompensation(rig.world)
+    t = time.perf_counter()
+    timings["wall_z_scan_s"] = t - t0
+    z_after = {}
+    for name, comp in zcomps.items():
+        z_after[name] = verify_z(rig, comp, fine, sessions / f"verify_z_{name}", settings=settings,
+                                 resume=resume, progress=progress)
+        rows.append(table2_rows(z_after[name], "after", name))
+    timings["wall_z_verify_s"] = time.perf_counter() - t
+    timings["sim_z_scan_s"] = float(emap.meta.get("measurement_time_s") or 0.0)
+
+    # ---- x-y: camera intrinsics, scan with the z compensation on, process, fit, verify (section 2.2)
+    maps_before = {"z": emap}
+    fitted = {"z": zfit.get("cubic", next(iter(zfit.values()))).predict(emap.points[:, :2])}
+    after_maps = {"z": z_after.get("cubic", next(iter(z_after.values())))}
+    comps: dict[str, object] = dict(zcomps)
+    if xy:
+        t = time.perf_counter()
+        out.mkdir(parents=True, exist_ok=True)
+        intr = _camera_intrinsics(rig, out, seed=spec.seed)
+        files.append(out / "camera_intrinsics.json")
+        square = float(rig.camera.board.square)  # the printed board's nominal square, known to the operator
+        xgrid = CircularGrid(spec.workspace_radius, p["xy_spacing"])
+        xfine = CircularGrid(spec.workspace_radius, p["xy_verify_spacing"])
+        z_for_xy = zcomps[schemes[0]]
+        run_xy_scan(rig, sessions / "xy", xgrid, cycles=p["xy_cycles"], directions=p["directions"],
+                    z_compensation=z_for_xy, resume=resume, progress=progress)
+        timings["wall_xy_scan_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        ex, ey, datum = load_xy_maps(sessions / "xy", square=square, intrinsics=intr, reprocess=True,
+                                     progress=progress)
+        timings["wall_xy_processing_s"] = time.perf_counter() - t
+        timings["sim_xy_scan_s"] = float(ex.meta.get("measurement_time_s") or 0.0)
+        rows += [table2_rows(ex, "before", "none"), table2_rows(ey, "before", "none")]
+        maps_before.update(x=ex, y=ey)
+        comps = {name: xyz_compensation(ex, ey, emap, name) for name in schemes}
+        comps["oracle"] = OracleCompensation(rig.world, directions=(0.0, 0.0, 0.0))
+        if xgrid.spacing == grid.spacing:
+            for a, m in (("x", ex), ("y", ey)):
+                fitted[a] = comps["cubic" if "cubic" in comps else schemes[0]].fitters[a].predict(
+                    m.physical[:, :2]) if m.physical is not None else None
+        t = time.perf_counter()
+        xy_after = {}
+        for name, comp in comps.items():
+            xy_after[name] = verify_xy(rig, comp, xfine, sessions / f"verify_xy_{name}", square=square,
+                                       intrinsics=intr, keep_images=keep_images, resume=resume, progress=progress)
+            rows += [table2_rows(xy_after[name][0], "after", name), table2_rows(xy_after[name][1], "after", name)]
+        timings["wall_xy_verify_s"] = time.perf_counter() - t
+        shown = "cubic" if "cubic" in xy_after else schemes[0]
+        after_maps.update(x=xy_after[shown][0], y=xy_after[shown][1])
+        timings["datum_rotation_deg"] = datum.rotation
+        timings["datum_scale"] = datum.scale
     for name, comp in comps.items():
-        after[name] = verify_z(rig, comp, fine, sessions / f"verify_{name}", settings=settings, resume=resume,
-                               progress=progress)
-        rows.append(table2_rows(after[name], "after", name))
-    t_verify = time.perf_counter()
+        if isinstance(comp, Compensation):
+            comp.save(out / f"compensation_{name}.json")
+            files.append(out / f"compensation_{name}.json")
 
     table = table2_frame(rows)
-    oracle_mean = float(table.query("stage == 'after' and scheme == 'oracle'")["mean_abs"].iloc[0])
-    table["ratio_to_oracle"] = np.where(table["stage"] == "after", table["mean_abs"] / oracle_mean, np.nan)
+    order = {"z": 0, "x": 1, "y": 2}
+    table = table.sort_values(["direction", "stage"], key=lambda s: s.map(order) if s.name == "direction"
+                              else s.map({"before": 0, "after": 1}), kind="stable").reset_index(drop=True)
+    oracle = table[(table["stage"] == "after") & (table["scheme"] == "oracle")].set_index("direction")["mean_abs"]
+    table["ratio_to_oracle"] = [r.mean_abs / oracle[r.direction] if r.stage == "after" else np.nan
+                                for r in table.itertuples()]
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "table2.csv", index=False, float_format="%.6f")
     files.append(out / "table2.csv")
 
-    ok = emap.usable
-    with publication_style():
-        fig6 = figure_6(emap.points[ok, :2], {"z": emap.deviation[ok]},
-                        {"z": fitted_at_grid.get("cubic", next(iter(fitted_at_grid.values())))[ok]})
-        files += save_figure(fig6, out / "figure_6_z")
-        shown = "cubic" if "cubic" in after else next(iter(after))
-        a = after[shown]
-        fig7 = figure_7(a.points[a.usable, :2], {"z": a.deviation[a.usable]})
-        files += save_figure(fig7, out / "figure_7_z")
-    t_end = time.perf_counter()
-
-    timings = {"wall_scan_s": t_scan - t0, "wall_fit_s": t_fit - t_scan, "wall_verify_s": t_verify - t_fit,
-               "wall_figures_s": t_end - t_verify, "wall_total_s": t_end - t0,
-               "sim_z_scan_s": float(emap.meta.get("measurement_time_s") or 0.0),
-               "sim_verify_s": float(after[next(iter(after))].meta.get("measurement_time_s") or 0.0)}
-    summary = _summary(spec, protocol, p, grid, fine, table, timings, best=_best(table))
-    (out / "summary.md").write_text(summary, encoding="utf-8")
+    t = time.perf_counter()
+    figures = _figures(out, grid, maps_before, fitted, after_maps)
+    files += figures
+    timings["wall_figures_s"] = time.perf_counter() - t
+    timings["wall_total_s"] = time.perf_counter() - t0
+    (out / "summary.md").write_text(_summary(spec, protocol, p, grid, fine, table, timings, xy, figures),
+                                    encoding="utf-8")
     files.append(out / "summary.md")
     rig.close()
     return DemoResult(out=out, table2=table, files=files, timings=timings)
 
 
-def _best(table: pd.DataFrame) -> str:
-    after = table[(table["stage"] == "after") & (table["scheme"] != "oracle")]
-    return str(after.sort_values("mean_abs")["scheme"].iloc[0])
+def _figures(out: Path, grid: CircularGrid, before: dict, fitted: dict, after: dict) -> list[Path]:
+    """Figures 6 and 7: ``figure_6_z``/``figure_7_z`` (digital indicator) and, when x-y was
+    measured, ``figure_6_xy``/``figure_7_xy`` (camera-laser), each as PDF and PNG."""
+    files = []
+    with publication_style():
+        for group in (["z"], ["x", "y"]):
+            if not all(d in before for d in group):
+                continue
+            suffix = "".join(group)
+            pts = before[group[0]].points[:, :2]
+            dev = {d: np.where(before[d].usable, before[d].deviation, np.nan) for d in group}
+            fit = {d: np.where(before[d].usable, fitted[d], np.nan) for d in group if fitted.get(d) is not None}
+            # Colour maps read better than the paper's 3-D surfaces once x and y are drawn
+            # beside z; figure_6/figure_7(kind="surface") draw the paper's style.
+            files += save_figure(figure_6(pts, dev, fit, kind="map"), out / f"figure_6_{suffix}")
+            a = {d: after[d] for d in group}
+            apts = a[group[0]].points[:, :2]
+            adev = {d: np.where(a[d].usable, a[d].deviation, np.nan) for d in group}
+            files += save_figure(figure_7(apts, adev, kind="map"), out / f"figure_7_{suffix}")
+    return files
 
 
 def _md_table(df: pd.DataFrame) -> str:
@@ -168,58 +250,85 @@ def _md_table(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _summary(spec, protocol, p, grid, fine, table, timings, best) -> str:
-    before = table[table["stage"] == "before"].iloc[0]
-    best_row = table[(table["stage"] == "after") & (table["scheme"] == best)].iloc[0]
-    per_cycle_min = timings["sim_z_scan_s"] / p["cycles"] / 60.0
-    scale = 2053 / grid.size
-    paper_rows = []
-    for (_, stage), (mean, mx) in PAPER_TABLE2.items():
-        paper_rows.append(f"| paper, {stage} calibration | {mean:.3f} | {mx:.3f} |")
-    ours = [f"| pkmcal, before calibration | {before.mean_abs:.3f} | {before.max_abs:.3f} |"]
-    for _, r in table[table["stage"] == "after"].iterrows():
-        ours.append(f"| pkmcal, after ({r.scheme}) | {r.mean_abs:.4f} | {r.max_abs:.4f} |")
-    return f"""# pkmcal demo: z calibration of the simulated machine `{spec.name}`
+def _best(table: pd.DataFrame, direction: str) -> pd.Series:
+    a = table[(table["stage"] == "after") & (table["scheme"] != "oracle") & (table["direction"] == direction)]
+    return a.sort_values("mean_abs").iloc[0]
+
+
+def _summary(spec, protocol, p, grid, fine, table, timings, xy, figures) -> str:
+    dirs = [d for d in ("z", "x", "y") if d in set(table["direction"])]
+    lines = []
+    for d in dirs:
+        b = table[(table["direction"] == d) & (table["stage"] == "before")].iloc[0]
+        best = _best(table, d)
+        lines.append(f"- **{d}**: mean absolute deviation {b.mean_abs:.3f} mm before, {best.mean_abs:.4f} mm after "
+                     f"with `{best.scheme}` ({best.ratio_to_oracle:.2f} x the oracle); the paper: "
+                     f"{PAPER_TABLE2[(d, 'before')][0]:.3f} -> {PAPER_TABLE2[(d, 'after')][0]:.3f} mm.")
+    paper_cmp = ["| direction | stage | scheme | mean abs [mm] | max abs [mm] | paper mean | paper max |",
+                 "|---|---|---|---|---|---|---|"]
+    for r in table.itertuples():
+        pm, px = PAPER_TABLE2[(r.direction, r.stage)] if r.scheme in ("none", "cubic") else (np.nan, np.nan)
+        pcells = f"{pm:.3f} | {px:.3f}" if np.isfinite(pm) else " | "
+        paper_cmp.append(f"| {r.direction} | {r.stage} | {r.scheme} | {r.mean_abs:.4f} | {r.max_abs:.4f} | {pcells} |")
+    z_min = timings["sim_z_scan_s"] / p["cycles"] / 60.0
+    scale_z = 2053 / grid.size
+    times = [f"| z measurement, one cycle | {z_min:.1f} min ({grid.size} points; "
+             f"{z_min * scale_z:.0f} min for 2053) | {PAPER_TABLE1['z_measurement_min']:.0f} min |"]
+    if xy:
+        n_xy = CircularGrid(spec.workspace_radius, p["xy_spacing"]).size
+        xy_min = timings["sim_xy_scan_s"] / p["xy_cycles"] / 60.0
+        per_pair = timings["wall_xy_processing_s"] / max(n_xy * p["xy_cycles"], 1)
+        times += [f"| x-y measurement, one cycle | {xy_min:.1f} min ({n_xy} points; {xy_min * 2053 / n_xy:.0f} "
+                  f"min for 2053) | {PAPER_TABLE1['xy_measurement_min']:.0f} min |",
+                  f"| image processing, one cycle of 2053 points (all cores) | {per_pair * 2053:.0f} s | "
+                  f"{PAPER_TABLE1['image_processing_min']:.0f} min |",
+                  f"| image processing per grid point (corners + laser spot, all cores) | {per_pair * 1000:.1f} ms "
+                  f"| {PAPER_TABLE1['corner_detection_s_per_point'] + PAPER_TABLE1['laser_localisation_s_per_point']:.3f}"
+                  " s |"]
+    figs = [f"![{f.stem}]({f.name})" for f in figures if f.suffix == ".png"]
+    xy_note = ""
+    if xy:
+        xy_note = (f"\nThe board frame was aligned to the machine frame by a rigid least-squares fit over all points "
+                   f"(rotation {timings['datum_rotation_deg']:.3f} deg; the similarity scale of the same fit, "
+                   f"{timings['datum_scale']:.5f}, is reported and not applied: a misprinted board shows there).\n")
+    return f"""# pkmcal demo: calibration of the simulated machine `{spec.name}`
 
 {spec.description}
 
-Protocol `{protocol}`: calibration grid {p['spacing']} mm ({grid.size} points, radius {grid.radius} mm),
-{p['cycles']} cycle(s) ({p['directions']}); verification on a {p['verify_spacing']} mm grid ({fine.size} points),
-one run per scheme. The `oracle` inverts the simulator's true error exactly: its row is the noise floor.
+Protocol `{protocol}`: z on a {p['spacing']} mm grid ({grid.size} points, radius {grid.radius} mm),
+{p['cycles']} cycle(s) ({p['directions']}), verified on {p['verify_spacing']} mm ({fine.size} points);
+{"x-y on a " + str(p['xy_spacing']) + " mm grid, " + str(p['xy_cycles']) + " cycle(s), verified on "
+ + str(p['xy_verify_spacing']) + " mm" if xy else "no x-y calibration (no camera)"}. One verification run per
+scheme. The `oracle` inverts the simulator's true error exactly: its row is the noise floor.
 
 ## Result
 
-Mean absolute z deviation **{before.mean_abs:.3f} mm before** calibration, **{best_row.mean_abs:.4f} mm after**
-with the best scheme (`{best}`, {best_row.ratio_to_oracle:.2f} x the oracle).
+{chr(10).join(lines)}
+{xy_note}
+## Table II [mm], beside the paper's
 
-## Table II (digital indicator column) [mm]
+{chr(10).join(paper_cmp)}
 
-| | mean abs. Δz^d | max abs. Δz^d |
-|---|---|---|
-{chr(10).join(paper_rows)}
-{chr(10).join(ours)}
+The paper's "after" is its cubic; the camera-laser after-values of the paper include the black-square
+bias of its laser spot locator (section 4).
 
 Tidy form (`table2.csv`):
 
 {_md_table(table)}
 
-## Times
+## Table I: times
 
-- Simulated measurement time of the z scan: {timings['sim_z_scan_s'] / 60:.1f} min in all,
-  {per_cycle_min:.1f} min per cycle of {grid.size} points (about {per_cycle_min * scale:.0f} min for the
-  paper's 2053 points; the paper's Table I: {PAPER_Z_CYCLE_MIN:.0f} min).
-- Wall time of this run: {timings['wall_total_s']:.1f} s (scan {timings['wall_scan_s']:.1f} s, fits
-  {timings['wall_fit_s']:.2f} s, verification {timings['wall_verify_s']:.1f} s, figures {timings['wall_figures_s']:.1f} s).
+| step | pkmcal (simulated machine time; computer time) | paper |
+|---|---|---|
+{chr(10).join(times)}
+
+Wall time of this run: {timings['wall_total_s']:.0f} s.
 
 ## Figures
 
-Figure 6 (z): deviation before calibration and the fitted cubic.
+Figure 6: deviations before calibration and the fitted cubic. Figure 7: after calibration with the cubic.
 
-![Figure 6, z](figure_6_z.png)
+{chr(10).join(figs)}
 
-Figure 7 (z): deviation after calibration with the cubic.
-
-![Figure 7, z](figure_7_z.png)
-
-Files: `table2.csv`, `figure_6_z.pdf`, `figure_7_z.pdf`, `compensation_<scheme>.json`, raw sessions in `sessions/`.
+Files: `table2.csv`, the figures as PDF and PNG, `compensation_<scheme>.json`, raw sessions in `sessions/`.
 """

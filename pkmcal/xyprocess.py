@@ -163,8 +163,9 @@ def load_xy_results(session_path) -> pd.DataFrame:
     path = Path(session_path) / RESULTS_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: process the session first (process_xy_session)")
-    df = pd.read_csv(path, keep_default_na=False, na_values=["", "nan", "NaN"])
-    df["flag"] = df["flag"].fillna("").astype(str)
+    text_cols = ("direction", "flag", "reason", "square_white", "detector", "locator")
+    na = {c: ["", "nan", "NaN"] for c in RESULT_COLUMNS if c not in text_cols}
+    df = pd.read_csv(path, keep_default_na=False, na_values=na, dtype={c: str for c in text_cols})
     return df
 
 

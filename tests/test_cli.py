@@ -21,7 +21,8 @@ def test_demo_quick_writes_the_results_folder(quick_demo, capsys):
     code, out = quick_demo
     assert code == 0
     for name in ("table2.csv", "summary.md", "figure_6_z.pdf", "figure_6_z.png", "figure_7_z.pdf",
-                 "figure_7_z.png", "compensation_cubic.json"):
+                 "figure_7_z.png", "figure_6_xy.pdf", "figure_6_xy.png", "figure_7_xy.pdf", "figure_7_xy.png",
+                 "compensation_cubic.json", "camera_intrinsics.json"):
         assert (out / name).is_file(), name
         assert (out / name).stat().st_size > 0, name
     assert (out / "figure_6_z.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -38,13 +39,17 @@ def test_demo_table2_columns_and_rows(quick_demo):
     for row in [("before", "none"), ("after", "cubic"), ("after", "bicubic"), ("after", "bilinear"),
                 ("after", "oracle")]:
         assert row in rows, row
-    assert (t["direction"] == "z").all()
+    assert set(t["direction"]) == {"x", "y", "z"}
     assert (t["points"] > 0).all()
-    before = t[(t["stage"] == "before")]["mean_abs"].iloc[0]
-    after = t[(t["stage"] == "after")]
-    assert before > 0.3
-    assert (after["mean_abs"] < 0.05).all()
-    assert (after["max_abs"] >= after["mean_abs"]).all()
+    for d in "xyz":
+        td = t[t["direction"] == d]
+        assert set(zip(td["stage"], td["scheme"])) >= {("before", "none"), ("after", "cubic"), ("after", "oracle")}
+        before = td[(td["stage"] == "before")]["mean_abs"].iloc[0]
+        after = td[(td["stage"] == "after")]
+        assert before > 0.3
+        assert (after["mean_abs"] < before / 5).all(), d
+        assert (after["max_abs"] >= after["mean_abs"]).all()
+        assert (td.loc[td["scheme"] == "oracle", "ratio_to_oracle"] == 1.0).all()
 
 
 def test_demo_again_without_resume_exits_2_naming_the_folder(quick_demo, capsys):

@@ -41,14 +41,14 @@ import cv2
 import numpy as np
 
 __all__ = [
-    "DetectionFailure",
     "FAILURE_REASONS",
     "Corners",
+    "DetectionFailure",
     "Line",
-    "detect_corners_paper",
-    "detect_corners_opencv",
-    "parse_image_axes",
     "as_gray",
+    "detect_corners_opencv",
+    "detect_corners_paper",
+    "parse_image_axes",
 ]
 
 FAILURE_REASONS = (
@@ -328,7 +328,7 @@ def _lattice_vectors(pts: np.ndarray, axes: np.ndarray):
     np.fill_diagonal(dist, np.inf)
     nn = dist.min(axis=1)
     s = float(np.median(nn))
-    mask = (dist > 0.6 * s) & (dist < 1.45 * s)
+    mask = (dist > 0.6 * s) & (dist < 1.3 * s)
     vec = d[mask]
     if len(vec) < 2:
         return None
@@ -359,14 +359,49 @@ def _lattice_vectors(pts: np.ndarray, axes: np.ndarray):
 
 
 def _fit_h(labels: np.ndarray, px: np.ndarray) -> np.ndarray | None:
-    """Least-squares homography labels -> px (None if degenerate)."""
+    """Least-squares homography labels -> px, (3, 3), or None if degenerate.
+
+    Normalised DLT (Hartley): the labelling loop calls this several times per
+    image, and it is five times faster than cv2.findHomography for 20 points.
+    """
     if len(labels) < 4:
         return None
-    lab = labels.astype(np.float64)
-    if np.linalg.matrix_rank(lab - lab.mean(axis=0), tol=1e-6) < 2:
+    src = labels.astype(np.float64)
+    dst = np.asarray(px, dtype=np.float64)
+    d = src - src.mean(axis=0)
+    cov = d.T @ d
+    if np.linalg.det(cov) <= 1e-9 * max(np.trace(cov), 1e-12) ** 2:
+        return None                      # all on one line
+
+    def norm(p):
+        c = p.mean(axis=0)
+        d = np.sqrt(((p - c) ** 2).sum(axis=1).mean())
+        k = np.sqrt(2.0) / max(d, 1e-12)
+        return np.array([[k, 0, -k * c[0]], [0, k, -k * c[1]], [0, 0, 1.0]])
+
+    Ts, Td = norm(src), norm(dst)
+    a = src @ Ts[:2, :2].T + Ts[:2, 2]
+    b = dst @ Td[:2, :2].T + Td[:2, 2]
+    n = len(a)
+    A = np.zeros((2 * n, 9))
+    A[0::2, 0:2] = a
+    A[0::2, 2] = 1.0
+    A[0::2, 6:8] = -b[:, :1] * a
+    A[0::2, 8] = -b[:, 0]
+    A[1::2, 3:5] = a
+    A[1::2, 5] = 1.0
+    A[1::2, 6:8] = -b[:, 1:2] * a
+    A[1::2, 8] = -b[:, 1]
+    # full_matrices: with 4 points A is 8 x 9 and the solution is the 9th right singular vector.
+    _, sv, vt = np.linalg.svd(A, full_matrices=True)
+    if sv[7] < 1e-9 * sv[0]:
         return None
-    H, _ = cv2.findHomography(lab, px.astype(np.float64), 0)
-    if H is None or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-12:
+    Hn = vt[8].reshape(3, 3)
+    H = np.linalg.inv(Td) @ Hn @ Ts
+    if not np.isfinite(H).all() or abs(H[2, 2]) < 1e-15:
+        return None
+    H = H / H[2, 2]
+    if abs(np.linalg.det(H)) < 1e-12:
         return None
     return H
 
@@ -388,12 +423,19 @@ def _label_lattice(pts: np.ndarray, axes: np.ndarray, reproj_tol: float | None =
     i0 = int(np.argmin(np.hypot(*(pts - centre).T)))
     labf = (pts - pts[i0]) @ Minv.T
     lab = np.rint(labf).astype(int)
-    ok = (np.abs(labf - lab).max(axis=1) < 0.3) & (np.abs(lab).max(axis=1) <= 1)
+    resid = np.abs(labf - lab).max(axis=1)
     H = None
     tol = reproj_tol if reproj_tol is not None else max(2.0, 0.03 * s)
-    # Grow the labelled set: a homography fitted on the corners next to the
-    # centre extrapolates well over a few squares, and each refit reaches further.
-    for radius in (2, 4, 8, 10**6):
+    if np.mean(resid < 0.2) >= 0.9:
+        # Mild perspective: the local lattice steps label the whole view at once.
+        ok = resid < 0.2
+        radii = (10**6,)
+    else:
+        # Grow the labelled set: a homography fitted on the corners next to the
+        # centre extrapolates well over a few squares, and each refit reaches further.
+        ok = (resid < 0.3) & (np.abs(lab).max(axis=1) <= 1)
+        radii = (2, 4, 8, 10**6)
+    for radius in radii:
         Hn = _fit_h(lab[ok], pts[ok])
         if Hn is not None:
             H = Hn
@@ -414,10 +456,10 @@ def _label_lattice(pts: np.ndarray, axes: np.ndarray, reproj_tol: float | None =
     if H is None:
         raise DetectionFailure("too_few_corners", f"{int(ok.sum())} corners are consistent with a lattice "
                                "(need 4 not on one line); bring more of the board into view")
-    for _ in range(3):
+    for it in range(3):
         err = np.hypot(*(_apply_h(H, lab) - pts).T)
         good = ok & (err < tol)
-        if _ > 0 and np.array_equal(good, ok):
+        if it > 0 and np.array_equal(good, ok):
             break
         # Two candidates on one label: keep the one that fits best.
         order = np.argsort(err)
@@ -470,7 +512,8 @@ def _coarse_step(shape) -> int:
 
 
 def detect_corners_opencv(led_image, *, image_axes: str = "x+y-", border: int = 12,
-                          seed_homography: np.ndarray | None = None, coarse_step: int | None = None,
+                          seed_homography: np.ndarray | None = None, seed_square: float = 10.0,
+                          intrinsics=None, coarse_step: int | None = None,
                           subpix_half_window: int | None = None) -> Corners:
     """Chessboard corners in view, fast: saddle points, cornerSubPix, lattice labels.
 
@@ -490,16 +533,22 @@ def detect_corners_opencv(led_image, *, image_axes: str = "x+y-", border: int = 
         Corners closer than this to the image edge are rejected [px].
     seed_homography : (3, 3) ndarray, optional
         Image px -> local board mm of a previous measurement of the *same*
-        view (e.g. ``LocalMeasurement.homography`` of an earlier cycle at this
-        grid point, with a 10 mm square). The corners it predicts are refined
-        directly, skipping the coarse search; if fewer than 4 survive, the
-        full search runs.
+        view (e.g. ``LocalMeasurement.homography`` of an earlier image at this
+        grid point). The corners it predicts are refined directly, skipping
+        the coarse search; if fewer than 4 survive, the full search runs.
+    seed_square : float
+        Square side the seed homography's mm refer to [mm].
+    intrinsics : Intrinsics, optional
+        When the seed maps *undistorted* pixels (as ``LocalMeasurement.homography``
+        does when measured with intrinsics): its ``distort_points`` puts the
+        predicted corners back into the image.
     coarse_step : int, optional
-        Downscale factor of the coarse search; default from the image size
-        (8 for 700 x 875). A square should span at least 12 coarse pixels.
+        Downscale factor of the coarse search; a square should span at least
+        12 coarse pixels. Default: from the image size (8 for 700 x 875), then
+        2 and 4 times finer if too few corners are found.
     subpix_half_window : int, optional
-        Half window of cornerSubPix [px]; default 0.12 x the lattice spacing,
-        clipped to [5, 24].
+        Half window of cornerSubPix [px]; default 0.07 x the lattice spacing,
+        clipped to [5, 15].
 
     Returns
     -------
@@ -508,20 +557,37 @@ def detect_corners_opencv(led_image, *, image_axes: str = "x+y-", border: int = 
     Raises
     ------
     DetectionFailure
-        ``"corrupt_image"``, ``"no_board"`` (no X-junction structure),
+        ``"corrupt_image"``, ``"no_board"`` (no structure: a uniform image),
         ``"too_few_corners"`` (fewer than 4 usable corners).
     """
     gray = as_gray(led_image, "led_image")
     axes = parse_image_axes(image_axes)
     if seed_homography is not None:
-        res = _seeded(gray, np.asarray(seed_homography, dtype=float), axes, border, subpix_half_window)
+        res = _seeded(gray, np.asarray(seed_homography, dtype=float), axes, border, subpix_half_window,
+                      float(seed_square), intrinsics)
         if res is not None:
             return res
+    first = coarse_step or _coarse_step(gray.shape)
+    # Squares smaller than the view expects (a camera further away or a finer
+    # board) are found at a finer coarse scale; the default scale is tried first.
+    steps = [first] if coarse_step else sorted({first, max(first // 2, 2), max(first // 4, 2)}, reverse=True)
+    for k, step in enumerate(steps):
+        try:
+            return _detect_at_scale(gray, step, axes, border, subpix_half_window)
+        except DetectionFailure as exc:
+            if exc.reason != "too_few_corners" or k == len(steps) - 1:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _detect_at_scale(gray, step, axes, border, subpix_half_window) -> Corners:
+    """The coarse saddle search at one downscale factor, then refinement and labels."""
     h, w = gray.shape
-    step = coarse_step or _coarse_step(gray.shape)
     ws, hs = w // step, h // step
-    # An exact integer factor takes OpenCV's fast INTER_AREA path (4x faster).
-    small = cv2.resize(gray[:hs * step, :ws * step], (ws, hs), interpolation=cv2.INTER_AREA)
+    # Bilinear sampling (2 x 2 pixels per coarse pixel) is ten times faster than
+    # area averaging; the blur below averages the noise, and the coarse
+    # positions only seed cornerSubPix.
+    small = cv2.resize(gray[:hs * step, :ws * step], (ws, hs), interpolation=cv2.INTER_LINEAR)
     lo, hi = _contrast(small)
     contrast = hi - lo
     if contrast < 8:
@@ -538,8 +604,9 @@ def detect_corners_opencv(led_image, *, image_axes: str = "x+y-", border: int = 
     cand[:, :1] = cand[:, -1:] = False
     ys, xs = np.nonzero(cand)
     if len(xs) == 0:
-        raise DetectionFailure("no_board", "no chessboard X-junction in the LED image (saddle response "
-                               f"max {float(resp.max()):.4f}); check the board is in view, lit and in focus")
+        raise DetectionFailure("too_few_corners", "the LED image has contrast but no chessboard X-junction "
+                               f"(saddle response max {float(resp.max()):.4f}); the view must hold at least 4 "
+                               "corners: raise the camera, or check the board and the focus")
     # Sub-pixel peak at the coarse scale: a 3-point parabola per axis.
     r0 = resp[ys, xs]
     dx = 0.5 * (resp[ys, xs - 1] - resp[ys, xs + 1]) / np.minimum(resp[ys, xs - 1] + resp[ys, xs + 1] - 2 * r0, -1e-12)
@@ -555,11 +622,11 @@ def detect_corners_opencv(led_image, *, image_axes: str = "x+y-", border: int = 
     cs = cs[score > 0.5]
     n_cand = len(cs)
     if n_cand == 0:
-        raise DetectionFailure("no_board", "saddle points were found but none looks like a chessboard "
+        raise DetectionFailure("too_few_corners", "saddle points were found but none looks like a chessboard "
                                "X-junction; check the board is in view, lit and in focus")
     pts = (cs + 0.5) * step - 0.5
     spacing = s_small * step
-    hw = subpix_half_window or int(np.clip(0.12 * spacing, 5, 24))
+    hw = subpix_half_window or int(np.clip(0.07 * spacing, 5, 15))
     pts = _subpix(gray, pts, hw)
     pts = _dedupe(pts, 0.2 * spacing)
     return _finish(gray, pts, axes, border, "opencv", None, {"coarse_step": step, "subpix_half_window": hw},
@@ -580,7 +647,7 @@ def _dedupe(pts: np.ndarray, tol: float) -> np.ndarray:
     return pts[keep]
 
 
-def _seeded(gray, H_img_to_mm, axes, border, half_win) -> Corners | None:
+def _seeded(gray, H_img_to_mm, axes, border, half_win, sq, intrinsics) -> Corners | None:
     """Refine the corners a previous homography predicts; None if that fails."""
     h, w = gray.shape
     try:
@@ -588,9 +655,7 @@ def _seeded(gray, H_img_to_mm, axes, border, half_win) -> Corners | None:
     except np.linalg.LinAlgError:
         return None
     box = _apply_h(H_img_to_mm, np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float))
-    # The seed's square side: distance of the lattice points, estimated from the mapped image.
     span = np.ptp(box, axis=0)
-    sq = 10.0
     lo = np.floor(box.min(axis=0) / sq).astype(int) - 1
     hi = np.ceil(box.max(axis=0) / sq).astype(int) + 1
     if np.any(hi - lo > 200) or not np.isfinite(span).all():
@@ -598,7 +663,9 @@ def _seeded(gray, H_img_to_mm, axes, border, half_win) -> Corners | None:
     I, J = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
     grid = np.stack([I.ravel(), J.ravel()], axis=1) * sq
     pred = _apply_h(Hinv, grid)
-    m = 2 * border
+    if intrinsics is not None:
+        pred = _distort(intrinsics, pred)
+    m = border + 2
     inside = (pred[:, 0] >= m) & (pred[:, 0] <= w - 1 - m) & (pred[:, 1] >= m) & (pred[:, 1] <= h - 1 - m)
     pred = pred[inside]
     if len(pred) < 4:
@@ -606,7 +673,7 @@ def _seeded(gray, H_img_to_mm, axes, border, half_win) -> Corners | None:
     dd = np.hypot(*(pred[None] - pred[:, None]).transpose(2, 0, 1))
     np.fill_diagonal(dd, np.inf)
     spacing = float(np.median(dd.min(axis=1)))
-    hw = half_win or int(np.clip(0.12 * spacing, 5, 24))
+    hw = half_win or int(np.clip(0.07 * spacing, 5, 15))
     ref = _subpix(gray, pred, hw)
     lo_, hi_ = _contrast(gray[::4, ::4])
     f = gray.astype(np.float32)
@@ -684,7 +751,7 @@ def _ransac_lines(pts: np.ndarray, ori: np.ndarray, rng: np.random.Generator, *,
             q = P[inl]
             c = q.mean(0)
             # Total least squares: the normal is the covariance's smallest eigenvector.
-            evals, evecs = np.linalg.eigh(np.cov((q - c).T))
+            _, evecs = np.linalg.eigh(np.cov((q - c).T))
             n_k = evecs[:, 0]
             o_k = float(n_k @ c)
         dist_all = np.abs(P @ n_k - o_k)
@@ -843,17 +910,19 @@ def detect_corners_paper(led_image, *, image_axes: str = "x+y-", border: int = 1
     score = _x_junction_score(fblur, inter, 0.25 * spacing, hi - lo)
     cand = inter[score > 0.5]
     n_cand = len(cand)
-    hw = int(np.clip(0.12 * spacing, 5, 24))
+    hw = int(np.clip(0.07 * spacing, 5, 15))
     if subpix and n_cand:
         ref = _subpix(gray, cand, hw)
         cand = np.where((np.hypot(*(ref - cand).T) < 0.5 * hw)[:, None], ref, cand)
     q = {"n_lines": len(lines), "line_rms_px": float(np.sqrt(np.mean([L.rms_px ** 2 for L in lines]))),
-         "n_edge_px": int(len(xs)), "subpix_half_window": hw if subpix else 0}
+         "n_edge_px": len(xs), "subpix_half_window": hw if subpix else 0}
     return _finish(gray, cand, axes, border, "paper", lines, q, n_cand)
 
 
 def _distort(intrinsics, pts_undist: np.ndarray) -> np.ndarray:
     """Undistorted px (N, 2) -> distorted px through K and dist (the inverse of undistort_points)."""
+    if hasattr(intrinsics, "distort_points"):
+        return np.asarray(intrinsics.distort_points(pts_undist), dtype=float).reshape(-1, 2)
     K = np.asarray(intrinsics.K, dtype=float)
     dist = np.asarray(getattr(intrinsics, "dist", np.zeros(5)), dtype=float).ravel()
     xn = np.column_stack([pts_undist, np.ones(len(pts_undist))]) @ np.linalg.inv(K).T

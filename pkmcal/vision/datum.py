@@ -176,8 +176,23 @@ def unwrap_squares(commanded_xy, fraction, square_is_white, square: float, *, ro
         resid = transform.machine_from_board(board[done]) - cmd[done]
         A = _design(cmd[done] - center, scale)
         coef = np.linalg.lstsq(A, resid, rcond=None)[0] if done.sum() >= 12 else np.zeros((6, 2))
-    # Final check against the final model: how far is each spot from where it should be?
+    # Final check: how far is each spot from where its neighbours say it should be? The
+    # prediction leaves the point itself out (median error of its nearest measured
+    # neighbours), so a wrongly placed point cannot pull its own prediction along.
     err = _design(cmd - center, scale) @ coef
+    placed = ok & np.isfinite(board).all(axis=1)
+    if placed.sum() > 4:
+        from scipy.spatial import cKDTree
+
+        resid = np.full((n, 2), np.nan)
+        resid[placed] = transform.machine_from_board(board[placed]) - cmd[placed]
+        src = np.flatnonzero(placed)
+        k = min(9, src.size)
+        _, nb = cKDTree(cmd[src]).query(cmd, k=k)
+        neighbours = src[nb]                                   # (n, k), may include the point itself
+        own = neighbours == np.arange(n)[:, None]
+        vals = np.where(own[:, :, None], np.nan, resid[neighbours])
+        err = np.nanmedian(vals, axis=1)
     pred = transform.board_from_machine(cmd + err)
     off = np.abs(board - pred) / square
     amb = ok & (off > 0.5 - margin).any(axis=1)

@@ -11,15 +11,20 @@ the white square -- the "bumps" of the paper's section 4.
 - :func:`locate_spot_weighted` -- a least-squares fit of an elliptical
   Gaussian spot over the unsaturated pixels of a region around the spot, with
   a background term, and *reflectance-normalised* with the LED image: the model
-  is ``laser = c0 + c1 R + G(x) (alpha + beta R)`` where ``R`` is the LED image
-  divided by its local white level. The fit finds how strongly the spot
-  follows the reflectance (``beta / (alpha + beta)``: about 1 on a printed
-  black/white board, 0 on a board whose colours reflect the laser alike), so
-  its centre is the centre of the irradiance, unbiased by black squares.
-  Saturated pixels are left out (the unsaturated flanks fix the centre) and
-  counted.
+  is ``laser = c0 + c1 R + G (alpha + beta R) + beta s2 grad G . grad R`` where
+  ``R`` is the LED image over the region divided by its white level (the
+  reflectance as the camera sees it, through the same blur) and the last term
+  is the lens blur acting on the product of spot and reflectance. The fit
+  finds how strongly the spot follows the reflectance (``beta / (alpha +
+  beta)``: about 1 on a printed black/white board, 0 on a board whose colours
+  reflect the laser alike), so its centre is the centre of the irradiance,
+  unbiased by black squares. Saturated pixels are left out (the unsaturated
+  flanks fix the centre) and counted.
 
 Both work on the original (distorted) image; the caller undistorts the centre.
+(The paper thresholds the reprojected image; thresholding the original and
+mapping the centre through the homography is the same up to the blob's
+perspective, and does not resample the image.)
 """
 
 from __future__ import annotations
@@ -53,9 +58,11 @@ class Spot:
         image), ``"gauss"`` (Gaussian fit without it) or ``"centroid"`` (the
         fit's fallback: background-subtracted, normalised, weighted centroid).
     quality : dict
-        Diagnostics: ``background`` [DN], ``sigma_px`` (fitted spot size),
-        ``coupling`` (how much the spot follows the reflectance, 0 to 1),
-        ``fit_rms`` [DN], ``n_fit_px``.
+        Diagnostics: ``background`` [DN], ``noise`` [DN], ``roi`` (x0, x1,
+        y0, y1) [px]; for the fit ``sigma_px`` (spot size, geometric mean of
+        the ellipse's axes), ``coupling`` (how much the spot follows the
+        reflectance, about 0 to 1), ``blur_var_px2`` (blur measured on the LED
+        image's edges), ``fit_rms`` [DN], ``n_fit_px``, ``fit_iterations``.
     """
 
     center_px: np.ndarray
@@ -70,10 +77,9 @@ class Spot:
 class _Coarse:
     peak_xy: np.ndarray      # (2,) int, full-resolution brightest pixel
     peak: float              # 3x3 mean at peak [DN]
-    background: float        # [DN]
+    background: float        # local background under the spot [DN]
     noise: float             # [DN]
     sigma: float             # rough spot size [px]
-    step: int
 
 
 def _coarse_step(shape) -> int:
@@ -82,11 +88,65 @@ def _coarse_step(shape) -> int:
 
 def _noise_level(gray: np.ndarray) -> float:
     """Robust pixel noise [DN] from differences of horizontal neighbours on a sparse grid."""
-    a = gray[::7, 0:-1:5].astype(np.int16)
-    b = gray[::7, 1::5].astype(np.int16)
+    a = gray[3::13, 0:-1:5].astype(np.int16)
+    b = gray[3::13, 1::5].astype(np.int16)
     n = min(a.shape[1], b.shape[1])
     d = np.abs(a[:, :n] - b[:, :n])
     return float(np.median(d)) * 1.4826 / np.sqrt(2.0) + 0.3
+
+
+def _spot_outside(peak_xy, box, shape, border):
+    """DetectionFailure("spot_outside_view") if the spot's extent ``box`` = (x0, y0, x1, y1) [px]
+    comes closer than ``border`` to the image edge (a box of None reaches the edge)."""
+    h, w = shape
+    if box is None:
+        where = "reaches the image edge"
+    else:
+        x0, y0, x1, y1 = box
+        if x0 >= border and y0 >= border and x1 <= w - 1 - border and y1 <= h - 1 - border:
+            return
+        where = f"spans x {x0}-{x1}, y {y0}-{y1} px, within {border} px of the image edge"
+    raise DetectionFailure("spot_outside_view", f"the laser spot (peak at x={int(peak_xy[0])}, y={int(peak_xy[1])} "
+                           f"px) {where}; the spot must be fully in view: centre the camera on the laser "
+                           "or move the grid point inwards")
+
+
+def _find_spot_fast(gray: np.ndarray, border: int, r: int = 40) -> _Coarse | None:
+    """The common case in a few tenths of a millisecond: a spot far brighter than the board.
+
+    The brightest pixel, if it stands well above the 99th percentile of the
+    image, is the spot; its extent is read in a window around it. None when
+    the case is not clear (a spot on a black square, a spot larger than the
+    window): then :func:`_find_spot` decides.
+    """
+    h, w = gray.shape
+    _, gmax, _, (gx, gy) = cv2.minMaxLoc(gray)
+    sub = np.ascontiguousarray(gray[::8, ::8])
+    hist = cv2.calcHist([sub], [0], None, [256], [0, 256]).ravel()
+    p99 = float(np.searchsorted(np.cumsum(hist), 0.99 * hist.sum()))
+    if gmax - p99 < 60:
+        return None
+    x0, x1 = max(gx - r, 0), min(gx + r + 1, w)
+    y0, y1 = max(gy - r, 0), min(gy + r + 1, h)
+    win = cv2.blur(gray[y0:y1, x0:x1], (3, 3))
+    _, pmax, _, (px, py) = cv2.minMaxLoc(win)
+    ring = np.concatenate([win[0], win[-1], win[:, 0], win[:, -1]]).astype(np.float64)
+    bg = float(np.median(ring))
+    if pmax - bg < 60:
+        return None
+    mask = (win > bg + 0.2 * (pmax - bg)).astype(np.uint8)
+    _, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    bx, by, bw, bh, _ = stats[lab[py, px]]
+    # A spot reaching the window's edge (inside the image) is bigger than the window.
+    if (bx == 0 and x0 > 0) or (by == 0 and y0 > 0) or (bx + bw == x1 - x0 and x1 < w) \
+            or (by + bh == y1 - y0 and y1 < h):
+        return None
+    peak_xy = np.array([px + x0, py + y0])
+    _spot_outside(peak_xy, (bx + x0, by + y0, bx + x0 + bw - 1, by + y0 + bh - 1), gray.shape, border)
+    # The ring crosses board edges: a median, not a standard deviation.
+    noise = float(np.median(np.abs(np.diff(ring)))) * 1.4826 / np.sqrt(2.0) + 0.3
+    sigma = max(bw, bh) / 2.0 / 1.79
+    return _Coarse(peak_xy=peak_xy, peak=float(pmax), background=bg, noise=noise, sigma=max(sigma, 1.5))
 
 
 def _find_spot(gray: np.ndarray, border: int) -> _Coarse:
@@ -98,6 +158,9 @@ def _find_spot(gray: np.ndarray, border: int) -> _Coarse:
     of the squares, and leaves the spot: a spot on a black square, ten times
     dimmer than on white, is found as surely as one on white.
     """
+    fast = _find_spot_fast(gray, border)
+    if fast is not None:
+        return fast
     h, w = gray.shape
     step = _coarse_step(gray.shape)
     ws, hs = w // step, h // step
@@ -128,16 +191,11 @@ def _find_spot(gray: np.ndarray, border: int) -> _Coarse:
     bx, by, bw, bh, _ = stats[comp]
     fx0, fy0 = bx * step, by * step
     fx1, fy1 = (bx + bw) * step - 1, (by + bh) * step - 1
-    m = border
-    if fx0 < m or fy0 < m or fx1 > (ws * step - 1) - m or fy1 > (hs * step - 1) - m \
-            or bx == 0 or by == 0 or bx + bw == ws or by + bh == hs:
-        raise DetectionFailure("spot_outside_view", f"the laser spot (peak at x={peak_xy[0]}, y={peak_xy[1]} px, "
-                               f"extent x {fx0}-{fx1}, y {fy0}-{fy1} px) touches the image border; the spot "
-                               "must be fully in view: centre the camera on the laser or move the point inwards")
+    edge = bx == 0 or by == 0 or bx + bw == ws or by + bh == hs
+    _spot_outside(peak_xy, None if edge else (fx0, fy0, fx1, fy1), gray.shape, border)
     # At 20 % of the peak a Gaussian spans +-1.79 sigma; the larger side survives a black square.
     sigma = max(bw, bh) * step / 2.0 / 1.79
-    return _Coarse(peak_xy=peak_xy, peak=float(pmax), background=bg, noise=noise, sigma=max(sigma, 1.5),
-                   step=step)
+    return _Coarse(peak_xy=peak_xy, peak=float(pmax), background=bg, noise=noise, sigma=max(sigma, 1.5))
 
 
 def _roi(co: _Coarse, shape, k: float = 3.5, pad: int = 4):
@@ -158,8 +216,8 @@ def locate_spot_threshold(laser_image, *, threshold: float | None = None, border
     laser_image : (H, W) ndarray of uint8
         Laser on, LEDs off.
     threshold : float, optional
-        Absolute threshold [DN]. Default: half-way between the background
-        (the image median) and the spot's peak.
+        Absolute threshold [DN]. Default: half-way between the local
+        background under the spot and the spot's peak.
     border : int
         A spot reaching within this distance of the image edge is rejected [px].
 
@@ -192,45 +250,21 @@ def locate_spot_threshold(laser_image, *, threshold: float | None = None, border
                                              "noise": co.noise})
 
 
-def _white_level(led: np.ndarray, step: int, pts: np.ndarray) -> np.ndarray:
-    """The LED image's local white level [DN] at (N, 2) pixel positions.
-
-    A max filter wider than a square (a third of the view) then a blur: a
-    smooth map of the lighting, so that LED / white is the reflectance (1 on
-    white) and the lighting's own gradient does not tilt the spot.
-    """
-    h, w = led.shape
-    ws, hs = w // step, h // step
-    small = cv2.resize(led[:hs * step, :ws * step], (ws, hs), interpolation=cv2.INTER_AREA)
-    k = max(3, (min(ws, hs) // 3) | 1)
-    white = cv2.dilate(small, np.ones((k, k), np.uint8)).astype(np.float32)
-    white = cv2.GaussianBlur(white, (0, 0), k / 2.0)
-    q = (pts + 0.5) / step - 0.5
-    xs = np.clip(q[:, 0], 0, ws - 1.001)
-    ys = np.clip(q[:, 1], 0, hs - 1.001)
-    x0 = xs.astype(np.intp)
-    y0 = ys.astype(np.intp)
-    fx, fy = xs - x0, ys - y0
-    v = ((white[y0, x0] * (1 - fx) + white[y0, x0 + 1] * fx) * (1 - fy)
-         + (white[y0 + 1, x0] * (1 - fx) + white[y0 + 1, x0 + 1] * fx) * fy)
-    return np.maximum(v, 1.0)
-
-
-def _reflectance_roi(led: np.ndarray, step: int, x0: int, x1: int, y0: int, y1: int,
-                     snap_radius: int) -> np.ndarray | None:
+def _reflectance_roi(led: np.ndarray, x0: int, x1: int, y0: int, y1: int, snap_radius: int) -> tuple[np.ndarray, float] | None:
     """Relative reflectance (about 1 on white) over an ROI of the LED image, denoised.
 
     The LED image's noise would enter the spot model through R; inside a
     square the reflectance is flat, so the pixels farther than ``snap_radius``
     from a black/white boundary get their class's mean, and only the edge band
-    keeps its measured (sub-pixel) values. None when the ROI holds one colour.
+    keeps its measured (sub-pixel) values. Also returns the blur variance
+    measured on the edges [px^2]. None when the ROI holds one colour.
     """
-    roi = led[y0:y1, x0:x1].astype(np.float64)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    white = _white_level(led, step, np.stack([xx.ravel(), yy.ravel()], axis=1)).reshape(roi.shape)
-    R = roi / white
-    lo, hi = np.percentile(R, [5, 95])
-    if hi - lo < 0.1:
+    roi = led[y0:y1, x0:x1]
+    hist = cv2.calcHist([roi], [0], None, [256], [0, 256]).ravel()
+    cdf = np.cumsum(hist) / max(hist.sum(), 1.0)
+    lo, hi = float(np.searchsorted(cdf, 0.05)), float(np.searchsorted(cdf, 0.95))
+    R = roi.astype(np.float64)
+    if hi - lo < 0.1 * max(hi, 1.0):
         return None
     t = 0.5 * (lo + hi)
     for _ in range(3):
@@ -238,7 +272,23 @@ def _reflectance_roi(led: np.ndarray, step: int, x0: int, x1: int, y0: int, y1: 
         if m.all() or not m.any():
             return None
         t = 0.5 * (R[m].mean() + R[~m].mean())
+    lev_w = R[R > t].mean()
+    # The model is affine in R, so any scale will do; the white level makes R about 1 on white.
+    R /= lev_w
+    t /= lev_w
     is_white = (R > t).astype(np.uint8)
+    lev_w, lev_b = 1.0, R[R <= t].mean()
+    # Blur from the edges: across a Gaussian-blurred step of height dR,
+    # sum|grad R| / sum|grad R|^2 = 2 sqrt(pi) sigma / dR per unit edge length.
+    # Central differences add about 0.25 px^2.
+    gy, gx = np.gradient(R)
+    gm = np.hypot(gx, gy)
+    dR = lev_w - lev_b
+    band = gm > 0.03 * dR
+    blur_var = 0.7
+    if band.sum() > 10:
+        sig = dR * gm[band].sum() / (2.0 * np.sqrt(np.pi) * (gm[band] ** 2).sum())
+        blur_var = float(np.clip(sig * sig - 0.25, 0.0, 9.0))
     if snap_radius > 0:
         k = np.ones((2 * snap_radius + 1, 2 * snap_radius + 1), np.uint8)
         wi = cv2.erode(is_white, k, borderType=cv2.BORDER_REPLICATE) > 0
@@ -247,99 +297,223 @@ def _reflectance_roi(led: np.ndarray, step: int, x0: int, x1: int, y0: int, y1: 
             R[wi] = R[wi].mean()
         if bi.any():
             R[bi] = R[bi].mean()
-    return R
+    return R, blur_var
 
 
-def _fit_gauss(x, y, z, R, c_init, sigma_init, bg_init, iters=15):
-    """Levenberg-Marquardt fit of z = c0 + c1 R + G (alpha + beta R), G an elliptical Gaussian.
+def _better_start(full, R2, xx, yy, cands, sigma) -> np.ndarray:
+    """Of candidate spot centres, the one whose Gaussian explains the region best.
 
-    Parameters ``p = (cx, cy, a11, a12, a22, c0, c1, alpha, beta)`` with the
-    inverse covariance ``[[a11, a12], [a12, a22]]`` [1/px^2]; without
-    reflectance (R is None) ``c1`` and ``beta`` are dropped.
-    Returns (p, rms) or None when the fit fails.
+    One linear least-squares solve per candidate (background, reflectance,
+    spot, spot x reflectance) on every other pixel: it tells a spot that
+    follows the reflectance (its centre is the normalised centroid) from one
+    that does not (the plain centroid) before the full fit.
+    """
+    z = full[::2, ::2].ravel()
+    R = R2[::2, ::2].ravel()
+    x = xx[::2, ::2].ravel()
+    y = yy[::2, ::2].ravel()
+    one = np.ones_like(z)
+    best, best_cost = cands[0], np.inf
+    for c in cands:
+        G = np.exp(-0.5 * ((x - c[0]) ** 2 + (y - c[1]) ** 2) / sigma ** 2)
+        B = np.stack([one, R, G, G * R], axis=1)
+        coef, *_ = np.linalg.lstsq(B, z, rcond=None)
+        r = z - B @ coef
+        cost = float(r @ r)
+        if cost < best_cost:
+            best, best_cost = c, cost
+    return np.asarray(best, dtype=float)
+
+
+def _fit_gauss(x, y, z, R, Rx, Ry, blur_var, starts, sigma_init, iters=12, shape=None):
+    """Levenberg-Marquardt fit of the spot model to pixel values.
+
+    With reflectance (``R`` given)::
+
+        z = c0 + c1 R + alpha G + beta (G R + s2 grad G . grad R)
+
+    ``G`` an elliptical Gaussian (centre ``cx, cy``, inverse covariance
+    ``[[a11, a12], [a12, a22]]`` [1/px^2]). The ``s2`` term is the first-order
+    effect of the lens blur (variance ``s2 = blur_var`` [px^2]) acting on the
+    product of spot and reflectance, blur(G R) = G blur(R) + s2 grad G . grad
+    blur(R) + ...: without it the centre is pulled toward a nearby edge by
+    about s2 / sigma. ``s2`` is measured on the LED image's edges, not fitted:
+    a free coefficient would trade off against the centre. Without
+    reflectance: ``z = c0 + A G``.
+
+    Parameters
+    ----------
+    x, y, z : (N,) ndarrays
+        Pixel positions [px] and values [DN].
+    R, Rx, Ry : (N,) ndarrays or None
+        Relative reflectance and its gradient [1/px] at the pixels.
+    blur_var : float
+        s2 [px^2].
+    starts : sequence of (2,) arrays
+        Candidate starting centres [px]; the best by initial residual is used.
+    sigma_init : float
+        Starting spot size [px].
+    shape : (2, 2) ndarray, optional
+        The spot's inverse covariance up to a factor (``det = 1``): only that
+        factor (the size) is fitted, not the ellipse.
+
+    Returns
+    -------
+    (p, rms, n_iter) or None
+        ``p = (cx, cy, a11, a12, a22, c0, c1, alpha, beta)`` (with
+        reflectance) or ``(cx, cy, a11, a12, a22, c0, A)``; rms residual [DN];
+        iterations used.
     """
     with_r = R is not None
+    n = len(z)
+    npar = 9 if with_r else 7
+    s2 = float(blur_var)
     a0 = 1.0 / sigma_init ** 2
-    amp = max(float(z.max() - bg_init), 1.0)
+    p = np.zeros(npar)
+    p[2:5] = (a0, 0.0, a0)
+    if shape is not None:
+        Q = np.asarray(shape, dtype=float)
+        qv = np.array([Q[0, 0], Q[0, 1], Q[1, 1]]) / np.sqrt(max(np.linalg.det(Q), 1e-18))
+        p[2:5] = a0 * qv
+    one = np.ones(n)
+    J = np.empty((n, npar))
+    J[:, 5] = 1.0
     if with_r:
-        p = np.array([c_init[0], c_init[1], a0, 0.0, a0, bg_init, 0.0, 0.0, amp])
-    else:
-        p = np.array([c_init[0], c_init[1], a0, 0.0, a0, bg_init, amp])
-    # Parameter scales, so one damping factor suits them all.
-    def model(p):
+        J[:, 6] = R
+
+    def evaluate(p):
         dx = x - p[0]
         dy = y - p[1]
-        q = p[2] * dx * dx + 2 * p[3] * dx * dy + p[4] * dy * dy
-        G = np.exp(-0.5 * np.minimum(q, 80.0))
+        ux = p[2] * dx + p[3] * dy
+        uy = p[3] * dx + p[4] * dy
+        q = dx * ux
+        q += dy * uy
+        np.minimum(q, 80.0, out=q)
+        q *= -0.5
+        G = np.exp(q, out=q)
         if with_r:
-            A = p[7] + p[8] * R
-            f = p[5] + p[6] * R + G * A
+            # grad G . grad R = -G (u . grad R)
+            Rq = ux * Rx
+            Rq += uy * Ry
+            Rq *= -s2
+            Rq += R
         else:
-            A = p[6]
-            f = p[5] + G * A
-        return f, G, A, dx, dy
+            Rq = None
+        return (dx, dy, ux, uy, G, Rq)
 
-    f, G, A, dx, dy = model(p)
-    r = z - f
-    cost = float(r @ r)
-    lam = 1e-3
-    for _ in range(iters):
-        AG = A * G
-        cols = [AG * (p[2] * dx + p[3] * dy), AG * (p[3] * dx + p[4] * dy), -0.5 * AG * dx * dx,
-                -AG * dx * dy, -0.5 * AG * dy * dy, np.ones_like(x)]
+    def model(p, aux):
+        G, Rq = aux[4], aux[5]
         if with_r:
-            cols += [R, G, G * R]
+            return p[5] + p[6] * R + G * (p[7] + p[8] * Rq)
+        return p[5] + p[6] * G
+
+    def fill_jacobian(p, aux):
+        dx, dy, ux, uy, G, Rq = aux
+        if with_r:
+            gam = p[8] * s2
+            GW = G * (p[7] + p[8] * Rq)          # G times d f / d G
+            gG = gam * G
+            J[:, 0] = ux * GW + gG * (p[2] * Rx + p[3] * Ry)
+            J[:, 1] = uy * GW + gG * (p[3] * Rx + p[4] * Ry)
+            J[:, 2] = -0.5 * dx * dx * GW - gG * dx * Rx
+            J[:, 3] = -dx * dy * GW - gG * (dy * Rx + dx * Ry)
+            J[:, 4] = -0.5 * dy * dy * GW - gG * dy * Ry
+            J[:, 7] = G
+            J[:, 8] = G * Rq
         else:
-            cols += [G]
-        J = np.stack(cols, axis=1)
-        JTJ = J.T @ J
-        g = J.T @ r
+            AG = p[6] * G
+            J[:, 0] = AG * ux
+            J[:, 1] = AG * uy
+            J[:, 2] = -0.5 * AG * dx * dx
+            J[:, 3] = -AG * dx * dy
+            J[:, 4] = -0.5 * AG * dy * dy
+            J[:, 6] = G
+
+    # The linear parameters for each starting centre (one least-squares solve
+    # each); the fit starts from the one that explains the pixels best.
+    best = None
+    for c in starts:
+        pc = p.copy()
+        pc[:2] = c
+        aux_c = evaluate(pc)
+        if with_r:
+            B = np.stack([one, R, aux_c[4], aux_c[4] * aux_c[5]], axis=1)
+        else:
+            B = np.stack([one, aux_c[4]], axis=1)
+        pc[5:], *_ = np.linalg.lstsq(B, z, rcond=None)
+        rc = z - model(pc, aux_c)
+        cc = float(rc @ rc)
+        if best is None or cc < best[0]:
+            best = (cc, pc, aux_c, rc)
+    cost, p, aux, r = best
+    lam = 1e-4
+    n_iter = 0
+    for n_iter in range(1, iters + 1):
+        fill_jacobian(p, aux)
+        if shape is not None:
+            # One size parameter t with (a11, a12, a22) = t * qv.
+            Jf = np.delete(J, (3, 4), axis=1)
+            Jf[:, 2] = J[:, 2:5] @ qv
+        else:
+            Jf = J
+        JTJ = Jf.T @ Jf
+        g = Jf.T @ r
         d = np.diag(JTJ).copy()
         d[d <= 0] = 1.0
         improved = False
+        done = False
         for _ in range(8):
             try:
                 step = np.linalg.solve(JTJ + lam * np.diag(d), g)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
+            if shape is not None:
+                step = np.concatenate([step[:2], step[2] * qv, step[3:]])
             pn = p + step
             if pn[2] <= 0 or pn[4] <= 0 or pn[2] * pn[4] - pn[3] ** 2 <= 0:
                 lam *= 10
                 continue
-            fn, Gn, An, dxn, dyn = model(pn)
-            rn = z - fn
+            auxn = evaluate(pn)
+            rn = z - model(pn, auxn)
             cn = float(rn @ rn)
             if cn < cost:
-                small = abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4
-                p, f, G, A, dx, dy, r, cost = pn, fn, Gn, An, dxn, dyn, rn, cn
+                done = (abs(step[0]) < 2e-3 and abs(step[1]) < 2e-3) or cost - cn < 1e-7 * cost
+                p, aux, r, cost = pn, auxn, rn, cn
                 lam = max(lam / 10, 1e-7)
                 improved = True
                 break
             lam *= 10
-        if not improved or small:
+        if not improved or done:
             break
     if not np.isfinite(p).all():
         return None
-    return p, float(np.sqrt(cost / max(len(z) - len(p), 1)))
+    return p, float(np.sqrt(cost / max(n - npar, 1))), n_iter
 
 
 def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250, border: int = 12,
-                         max_fit_px: int = 6000, snap_radius: int = 3) -> Spot:
+                         max_fit_px: int = 6000, snap_radius: int = 3, shape=None) -> Spot:
     """Unbiased spot centre: a reflectance-normalised, saturation-aware Gaussian fit.
 
-    1. The spot is found on a downscaled image; its region of interest (about
-       +-3.5 sigma) is cut from the full-resolution image.
-    2. With ``led_image``: ``R`` = LED image / its local white level (a smooth
-       map of the lighting), the board's reflectance seen by the camera through
-       the same blur.
-    3. Least-squares fit over the unsaturated pixels (``< saturation``) of
-       ``laser = c0 + c1 R + G(x) (alpha + beta R)``: ``c0 + c1 R`` is the dim
-       board under ambient light, ``G`` an elliptical Gaussian (centre, 2x2
-       inverse covariance); ``alpha + beta R`` lets the data say how much the
-       spot's brightness follows the reflectance. The centre of ``G`` is the
-       centre of the irradiance: the black squares do not pull it toward the
-       white one.
+    1. The spot is found (the brightest pixel when it stands out from the
+       board, else a top-hat of the downscaled image, which also finds a dim
+       spot on a black square); a region of about +-3.5 sigma is cut from the
+       full-resolution image.
+    2. With ``led_image``: ``R`` = LED image over the region / its white
+       level, the board's reflectance seen by the camera through the same blur;
+       inside the squares (away from the edges) it is replaced by its mean per
+       colour, so that the LED image's noise does not enter the model.
+    3. Levenberg-Marquardt fit over the unsaturated pixels (``< saturation``)
+       of ``laser = c0 + c1 R + G (alpha + beta R) + beta s2 grad G . grad R``:
+       ``c0 + c1 R`` is the dim board under ambient light, ``G`` an elliptical
+       Gaussian (centre, 2 x 2 inverse covariance); ``alpha + beta R`` lets the
+       data say how much the spot's brightness follows the reflectance; the
+       last term is the lens blur (variance ``s2``, measured on the LED
+       image's edges) acting on spot x reflectance, which would otherwise pull
+       the centre toward a nearby edge by about s2 / sigma. The centre of
+       ``G`` is the centre of the irradiance: the black squares do not pull it
+       toward the white one. The fit starts from the plain or from the
+       reflectance-normalised centroid, whichever explains the region better.
     4. If the fit fails, a background-subtracted, reflectance-normalised,
        intensity-weighted centroid is returned (``method="centroid"``).
 
@@ -361,6 +535,15 @@ def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250
         LED pixels farther than this from a black/white boundary take their
         square's mean reflectance (removes the LED image's noise from the
         model); about 2.5 x the blur sigma + 1 [px]; 0 keeps the raw values.
+    shape : (2, 2) ndarray or callable, optional
+        The spot's shape in the image as an inverse covariance up to a factor
+        (or a function of the spot's rough position (2,) [px] that returns
+        it), e.g. from the board homography for a spot that is round on the
+        table (``measure_point(spot_shape="round")``). Fixing the ellipse
+        leaves one size parameter: on an edge, where half of the spot is dim,
+        a free ellipse trades its width against the centre and is about twice
+        as noisy. A wrong shape biases spots on edges, so the default is a
+        free ellipse.
 
     Returns
     -------
@@ -381,45 +564,90 @@ def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250
                                    "in size; pass the two images of one grid point")
     co = _find_spot(gray, border)
     x0, x1, y0, y1 = _roi(co, gray.shape)
-    sub = max(1, int(np.ceil(np.sqrt((x1 - x0) * (y1 - y0) / max_fit_px))))
-    # Offset the subsampling grid so it is centred on the peak (symmetric sampling).
-    ox = (co.peak_xy[0] - x0) % sub
-    oy = (co.peak_xy[1] - y0) % sub
-    roi = gray[y0 + oy:y1:sub, x0 + ox:x1:sub].astype(np.float64)
-    yy, xx = np.mgrid[y0 + oy:y1:sub, x0 + ox:x1:sub]
-    x = xx.ravel().astype(np.float64)
-    y = yy.ravel().astype(np.float64)
-    z = roi.ravel()
-    sat_mask = z >= saturation
-    full_roi = gray[y0:y1, x0:x1]
-    n_sat = int(np.count_nonzero(full_roi >= saturation))
-    half = co.background + 0.5 * (co.peak - co.background)
-    area = float(np.count_nonzero(full_roi > half))
-    R = None
+    quality = {"background": co.background, "noise": co.noise}
+    full = gray[y0:y1, x0:x1].astype(np.float64)
+    R2 = None
+    blur_var = 0.0
     if led is not None:
-        R2 = _reflectance_roi(led, co.step, x0, x1, y0, y1, snap_radius)
-        if R2 is not None:
-            R = R2[oy::sub, ox::sub].ravel()
-    keep = ~sat_mask
-    xc, yc = float(co.peak_xy[0]), float(co.peak_xy[1])
-    # The fallback centroid doubles as the fit's start.
-    Rk = R if R is not None else 1.0
-    s_est = np.clip((z - co.background * (Rk if R is not None else 1.0)) / np.maximum(Rk, 0.05), 0, None)
-    wgt = np.where(s_est > 0.2 * s_est.max(), s_est, 0.0)
-    if wgt.sum() > 0:
-        xc, yc = float((wgt * x).sum() / wgt.sum()), float((wgt * y).sum() / wgt.sum())
-    quality = {"background": co.background, "noise": co.noise, "roi": (int(x0), int(x1), int(y0), int(y1)),
-               "subsample": sub}
+        rr = _reflectance_roi(led, x0, x1, y0, y1, snap_radius)
+        if rr is not None:
+            R2, blur_var = rr
+            quality["blur_var_px2"] = blur_var
+    # Two weighted centroids and sizes: of the background-subtracted image (right
+    # when the spot does not follow the reflectance) and of the same divided by
+    # R (right when it does). The fit starts from the one that explains the
+    # region better; the normalised one is the fallback.
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+
+    def centroid(img):
+        wgt = np.where(img > 0.2 * img.max(), img, 0.0)
+        sw = wgt.sum()
+        if sw <= 0:
+            return np.array(co.peak_xy, dtype=float), co.sigma
+        c = np.array([(wgt * xx).sum() / sw, (wgt * yy).sum() / sw])
+        # The area above half the peak is 2 pi ln2 sigma^2 for a Gaussian.
+        a_half = float(np.count_nonzero(img > 0.5 * img.max()))
+        return c, float(np.sqrt(a_half / (2 * np.pi * np.log(2))))
+
+    c_raw, sig_raw = centroid(full - co.background)
+    c_norm, sig_norm = c_raw, sig_raw
+    if R2 is not None:
+        c_norm, sig_norm = centroid((full - co.background * R2) / np.maximum(R2, 0.05))
+    sig0 = float(np.clip(max(sig_raw, sig_norm), 1.0, co.sigma * 1.5))
+    start = c_raw
+    if R2 is not None and np.hypot(*(c_norm - c_raw)) > 0.3:
+        start = _better_start(full, R2, xx, yy, (c_raw, c_norm), sig0)
+    xc, yc = float(start[0]), float(start[1])
+    mid = np.rint(start).astype(int)
+    # The fit region: +-3.2 sigma around the start, inside the first region.
+    r = int(np.ceil(3.2 * sig0)) + 3
+    fx0, fx1 = max(mid[0] - r, x0), min(mid[0] + r + 1, x1)
+    fy0, fy1 = max(mid[1] - r, y0), min(mid[1] + r + 1, y1)
+    sl = (slice(fy0 - y0, fy1 - y0), slice(fx0 - x0, fx1 - x0))
+    quality["roi"] = (int(fx0), int(fx1), int(fy0), int(fy1))
+    zf = full[sl]
+    n_sat = int(np.count_nonzero(zf >= saturation))
+    half = co.background + 0.5 * (co.peak - co.background)
+    area = float(np.count_nonzero(zf > half))
+    sub = max(1, int(np.ceil(np.sqrt(zf.size / max_fit_px))))
+    quality["subsample"] = sub
+    # Offset the subsampling grid so that it is centred on the start (symmetric sampling).
+    ox = (mid[0] - fx0) % sub
+    oy = (mid[1] - fy0) % sub
+    sl2 = (slice(sl[0].start + oy, sl[0].stop, sub), slice(sl[1].start + ox, sl[1].stop, sub))
+    z = full[sl2].ravel()
+    x = xx[sl2].ravel().astype(np.float64)
+    y = yy[sl2].ravel().astype(np.float64)
+    R = Rx = Ry = None
+    if R2 is not None:
+        # Central differences on the fit region only (one pixel of R2 around it where available).
+        gy0, gx0 = max(sl[0].start - 1, 0), max(sl[1].start - 1, 0)
+        sub_r = R2[gy0:sl[0].stop + 1, gx0:sl[1].stop + 1]
+        gy2, gx2 = np.gradient(sub_r)
+        sl3 = (slice(sl2[0].start - gy0, sl2[0].stop - gy0, sub), slice(sl2[1].start - gx0, sl2[1].stop - gx0, sub))
+        R = sub_r[sl3].ravel()
+        Rx = gx2[sl3].ravel()
+        Ry = gy2[sl3].ravel()
+    keep = z < saturation
+    starts = [start]
+    if callable(shape):
+        shape = shape(np.asarray(start, dtype=float))
     res = None
     if keep.sum() > 30:
-        res = _fit_gauss(x[keep], y[keep], z[keep], None if R is None else R[keep], (xc, yc), co.sigma,
-                         co.background)
+        if keep.all():
+            res = _fit_gauss(x, y, z, R, Rx, Ry, blur_var, starts, sig0, shape=shape)
+        elif R is None:
+            res = _fit_gauss(x[keep], y[keep], z[keep], None, None, None, 0.0, starts, sig0, shape=shape)
+        else:
+            res = _fit_gauss(x[keep], y[keep], z[keep], R[keep], Rx[keep], Ry[keep], blur_var, starts, sig0,
+                             shape=shape)
     method = "centroid"
-    center = np.array([xc, yc])
+    center = c_norm.copy()
     if res is not None:
-        p, rms = res
-        inside = x0 <= p[0] <= x1 - 1 and y0 <= p[1] <= y1 - 1
-        if inside and np.hypot(p[0] - xc, p[1] - yc) < 2.0 * co.sigma:
+        p, rms, n_iter = res
+        quality["fit_iterations"] = n_iter
+        inside = fx0 <= p[0] <= fx1 - 1 and fy0 <= p[1] <= fy1 - 1
+        if inside and np.hypot(p[0] - xc, p[1] - yc) < 2.0 * sig0:
             center = p[:2].copy()
             method = "gauss-reflectance" if R is not None else "gauss"
             cov = np.linalg.inv(np.array([[p[2], p[3]], [p[3], p[4]]]))

@@ -1,0 +1,170 @@
+"""The x-y scan, batch processing of its images, bad images, and the x-y maps."""
+
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from pkmcal.calibration import fit_xy, load_xy_maps, xyz_compensation
+from pkmcal.drivers import DeviceError, open_sim_rig
+from pkmcal.procedures import XY_COLUMNS, run_xy_scan
+from pkmcal.session import Session, SessionMismatchError
+from pkmcal.workspace import CircularGrid
+from pkmcal.xyprocess import load_xy_results, process_xy_session, xy_error_maps
+
+GRID = CircularGrid(40.0, 15.0)  # 1.5 squares: the spot lands on white and on black squares
+
+
+@pytest.fixture(scope="module")
+def xy_session(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("xy") / "s"
+    rig = open_sim_rig("paper_like")
+    run_xy_scan(rig, folder, GRID, cycles=2, directions="alternate", progress=False)
+    return folder
+
+
+def test_scan_records_every_stop_with_both_images(xy_session):
+    s = Session.load(xy_session)
+    rec = s.records()
+    assert list(rec.columns) == XY_COLUMNS
+    assert len(rec) == GRID.size * 2
+    assert not rec.duplicated(["cycle", "seq"]).any()
+    for name in pd.concat([rec["laser_png"], rec["led_png"]]):
+        img = cv2.imread(str(xy_session / name), cv2.IMREAD_UNCHANGED)
+        assert img is not None and img.shape == (875, 700) and img.dtype == np.uint8
+    # laser image: a spot over a dim board (dim itself on a black square); LED image: the board
+    peaks = []
+    for _, r in rec.iterrows():
+        laser = cv2.imread(str(xy_session / r["laser_png"]), cv2.IMREAD_UNCHANGED)
+        led = cv2.imread(str(xy_session / r["led_png"]), cv2.IMREAD_UNCHANGED)
+        peaks.append(int(laser.max()))
+        assert laser.max() > np.median(laser) + 10
+        assert np.percentile(led, 90) - np.percentile(led, 10) > 80
+    assert max(peaks) > 150
+
+
+def test_processing_measures_every_pair_in_parallel_or_not(xy_session):
+    serial = process_xy_session(xy_session, workers=1, progress=False, write=False)
+    with ThreadPoolExecutor(2) as ex:
+        parallel = process_xy_session(xy_session, executor=ex, chunk=3, progress=False, write=False)
+    assert (serial["flag"] == "").all(), serial[serial["flag"] != ""][["point", "reason"]]
+    pd.testing.assert_frame_equal(serial, parallel)
+    fr = serial[["frac_u", "frac_v"]].to_numpy()
+    assert ((fr >= 0) & (fr < 10)).all()
+
+
+def test_maps_against_ground_truth(xy_session):
+    """Ground truth: the measured x-y deviations follow the oracle's to within a few
+    hundredths of a mm once both are put in the same (datum) frame."""
+    from pkmcal.sim import OracleCompensation, SimWorld
+    from pkmcal.vision.datum import fit_rigid
+
+    process_xy_session(xy_session, workers=1, progress=False)
+    ex, ey, T = load_xy_maps(xy_session, progress=False)
+    assert ex.usable.all() and ey.usable.all()
+    oracle = OracleCompensation(SimWorld("paper_like"), directions=(0, 0, 0))
+    pts = GRID.points
+    true_phys = oracle.physical_from_command(pts)[:, :2]
+    # the datum frame is defined up to a rigid motion: compare after aligning
+    al = fit_rigid(ex.physical[:, :2], true_phys)
+    meas = al.machine_from_board(ex.physical[:, :2])
+    assert np.abs(meas - true_phys).max() < 0.05
+
+
+def test_bad_images_are_flagged_with_a_reason_and_the_batch_goes_on(xy_session, tmp_path):
+    import shutil
+
+    s = tmp_path / "s"
+    shutil.copytree(xy_session, s)
+    rec = Session.load(s).records()
+    led = cv2.imread(str(s / rec.loc[1, "led_png"]), cv2.IMREAD_UNCHANGED)
+    (s / rec.loc[0, "laser_png"]).write_bytes(b"\x89PNG\r\n\x1a\n not really")                    # corrupt PNG
+    cv2.imwrite(str(s / rec.loc[1, "led_png"]), led[:400, :300])                                  # wrong size
+    cv2.imwrite(str(s / rec.loc[2, "led_png"]), np.full_like(led, 4))                             # dark
+    cv2.imwrite(str(s / rec.loc[3, "led_png"]), np.full_like(led, 140))                           # no board
+    cv2.imwrite(str(s / rec.loc[4, "led_png"]), np.full_like(led, 255))                           # saturated
+    cv2.imwrite(str(s / rec.loc[5, "laser_png"]), np.full_like(led, 12))                          # no spot
+    laser = cv2.imread(str(s / rec.loc[6, "laser_png"]), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(s / rec.loc[6, "laser_png"]), np.roll(laser, (430, 340), axis=(0, 1)))       # spot at the edge
+    res = process_xy_session(s, workers=1, progress=False)
+    flags = dict(zip(res.index, res["flag"]))
+    assert flags[0] == "corrupt_image"
+    assert flags[1] == "wrong_size"
+    assert flags[2] == "dark_image"
+    assert flags[3] in ("no_board", "too_few_corners", "too_few_lines")
+    assert flags[4] == "saturated_image"
+    assert flags[5] == "spot_not_found"
+    assert flags[6] in ("spot_outside_view", "square_not_enclosed")
+    for i in range(7):
+        assert res.loc[i, "reason"], i
+    assert (res.loc[7:, "flag"] == "").all()
+    # the maps leave the flagged readings out; the other cycle still measures those points
+    ex, ey, _ = load_xy_maps(s, progress=False)
+    assert ex.usable.sum() == GRID.size
+    assert load_xy_results(s).shape[0] == len(rec)
+
+
+def test_a_point_whose_error_exceeds_half_a_square_is_flagged(xy_session):
+    res = process_xy_session(xy_session, workers=1, progress=False, write=False)
+    res.loc[res["point"] == 3, "frac_u"] = np.mod(res.loc[res["point"] == 3, "frac_u"] + 5.0, 10.0)
+    ex, ey, _ = xy_error_maps(res, GRID)
+    assert not ex.usable[3]
+    assert "ambiguous square" in ex.flags[3] or "colour" in ex.flags[3]
+    assert ex.usable.sum() == GRID.size - 1
+
+
+def test_camera_without_frame_stops_with_the_point_and_resume_completes(tmp_path):
+    rig = open_sim_rig("paper_like")
+    rig.camera.fail_next = 0
+    grab = rig.camera.grab
+    n = {"k": 0}
+
+    def flaky():
+        n["k"] += 1
+        if n["k"] == 7:
+            raise DeviceError("simulated camera: no frame")
+        return grab()
+
+    rig.camera.grab = flaky
+    with pytest.raises(DeviceError, match=r"grid point \d+ .*resume"):
+        run_xy_scan(rig, tmp_path / "s", GRID, cycles=1, progress=False)
+    done = Session.load(tmp_path / "s").records()
+    assert 0 < len(done) < GRID.size
+    with pytest.raises(SessionMismatchError):
+        run_xy_scan(rig, tmp_path / "s", CircularGrid(40.0, 10.0), cycles=1, progress=False, resume=True)
+    run_xy_scan(rig, tmp_path / "s", GRID, cycles=1, progress=False, resume=True)
+    rec = Session.load(tmp_path / "s").records()
+    assert len(rec) == GRID.size and not rec.duplicated(["cycle", "seq"]).any()
+
+
+def test_rig_without_camera_is_refused(tmp_path):
+    rig = open_sim_rig("paper_like")
+    rig.camera = None
+    with pytest.raises(ValueError, match="no camera"):
+        run_xy_scan(rig, tmp_path / "s", GRID, cycles=1, progress=False)
+
+
+def test_xy_fit_grid_schemes_invert_the_forward_map():
+    """fit_xy with a grid scheme inverts the forward error: commanding f_c(t) lands on t."""
+    from pkmcal.errormap import ErrorMap
+
+    g = CircularGrid(127.49, 10.0)
+    cmd = g.points
+    err = np.column_stack([0.8 * np.sin(cmd[:, 0] / 60.0), 0.5 * np.cos(cmd[:, 1] / 50.0)])  # r^p - r^d
+    phys = cmd.copy()
+    phys[:, :2] += err
+    n = len(cmd)
+    mk = lambda a, dev: ErrorMap(a, cmd, dev, np.zeros(n), np.ones(n, int), np.zeros(n, int),  # noqa: E731
+                                 np.full(n, "", dtype=object), {"grid": g.to_dict()}, phys)
+    ex, ey = mk("x", -err[:, 0]), mk("y", -err[:, 1])
+    for scheme in ("bicubic", "cubic"):
+        comp = xyz_compensation(ex, ey, None, scheme)
+        t = CircularGrid(100.0, 7.0).points
+        c = comp.command_from_physical(t)
+        landed = c[:, :2] + np.column_stack([0.8 * np.sin(c[:, 0] / 60.0), 0.5 * np.cos(c[:, 1] / 50.0)])
+        tol = 0.01 if scheme == "bicubic" else 0.1
+        assert np.abs(landed - t[:, :2]).max() < tol, scheme
+    fx, fy = fit_xy(ex, ey, "bilinear")
+    assert fx.name == "bilinear"
