@@ -55,6 +55,8 @@ PAPER_TABLE2 = {("z", "before"): (0.778, 2.008), ("z", "after"): (0.005, 0.059),
 PAPER_TABLE1 = {"z_measurement_min": 61.0, "xy_measurement_min": 58.0, "image_processing_min": 23.0,
                 "corner_detection_s_per_point": 0.531, "laser_localisation_s_per_point": 0.129}
 PAPER_Z_CYCLE_MIN = PAPER_TABLE1["z_measurement_min"]
+DATUM_NOTE = ("x, y: machine frame = board frame (u, v from its corner; square (i, j) white when i + j is even) "
+              "aligned by a rigid least-squares fit over all points (datum)")
 
 
 @dataclass
@@ -229,11 +231,17 @@ def _figures(out: Path, grid: CircularGrid, before: dict, fitted: dict, after: d
             fit = {d: np.where(before[d].usable, fitted[d], np.nan) for d in group if fitted.get(d) is not None}
             # Colour maps read better than the paper's 3-D surfaces once x and y are drawn
             # beside z; figure_6/figure_7(kind="surface") draw the paper's style.
-            files += save_figure(figure_6(pts, dev, fit, kind="map"), out / f"figure_6_{suffix}")
+            note = (DATUM_NOTE if suffix == "xy" else
+                    "z: height above the table; zero at the grid centre, touched without compensation (datum)")
+            fig6 = figure_6(pts, dev, fit, kind="map")
+            fig6.text(0.5, 0.0, note, ha="center", va="bottom", fontsize=6, color="0.35")
+            files += save_figure(fig6, out / f"figure_6_{suffix}")
             a = {d: after[d] for d in group}
             apts = a[group[0]].points[:, :2]
             adev = {d: np.where(a[d].usable, a[d].deviation, np.nan) for d in group}
-            files += save_figure(figure_7(apts, adev, kind="map"), out / f"figure_7_{suffix}")
+            fig7 = figure_7(apts, adev, kind="map")
+            fig7.text(0.5, 0.0, note, ha="center", va="bottom", fontsize=6, color="0.35")
+            files += save_figure(fig7, out / f"figure_7_{suffix}")
     return files
 
 

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from ._atomic import atomic_write
 from .errormap import ErrorMap, _robust_keep
 from .session import Session
-from .vision.datum import RigidTransform, unwrap_squares
+from .vision.datum import RigidTransform, fit_rigid, unwrap_squares
 from .workspace import CircularGrid
 
 __all__ = ["RESULT_COLUMNS", "process_xy_session", "process_pair", "xy_error_maps", "load_xy_results"]
@@ -170,8 +170,9 @@ def load_xy_results(session_path) -> pd.DataFrame:
 
 
 def xy_error_maps(results: pd.DataFrame, grid: CircularGrid, *, square: float = 10.0,
-                  rotation_guess: float = 0.0, outlier_k: float = 5.0, outlier_floor: float = 0.01,
-                  exclude=(), meta: dict | None = None) -> tuple[ErrorMap, ErrorMap, RigidTransform]:
+                  board_scale=(1.0, 1.0), rotation_guess: float = 0.0, outlier_k: float = 5.0,
+                  outlier_floor: float = 0.01, exclude=(), meta: dict | None = None,
+                  positions_path=None) -> tuple[ErrorMap, ErrorMap, RigidTransform]:
     """The Delta x^d and Delta y^d maps (eq. 10) from a processed x-y session.
 
     Each measured spot is put on the board (its square from the commanded
@@ -182,10 +183,24 @@ def xy_error_maps(results: pd.DataFrame, grid: CircularGrid, *, square: float = 
     The maps also carry the physical positions (``ErrorMap.physical``), the
     inputs of the paper's fit of f_c (physical -> command).
 
+    Parameters
+    ----------
+    square : the board's nominal square side [mm]
+    board_scale : (sx, sy) print scale of the board, printed / nominal, from the
+        100 mm rulers (``pkmcal board --check``): board coordinates are multiplied
+        by it, so a shrunk print does not become a machine error.
+    exclude : grid point indices to leave out (flagged in the image review)
+    positions_path : path, optional
+        Where to write the per-reading table (point, cycle, board u and v,
+        machine x and y, flag), e.g. ``xy_positions.csv`` in the session.
+
     Returns
     -------
     (ErrorMap x, ErrorMap y, RigidTransform board -> machine)
     """
+    sx, sy = (float(v) for v in board_scale)
+    if not (0.5 < sx < 2 and 0.5 < sy < 2):
+        raise ValueError(f"board_scale must be the printed/nominal ratio per axis (about 1), got {board_scale}")
     pts = grid.points
     r = results.reset_index(drop=True)
     usable = (r["flag"].astype(str) == "") & np.isfinite(r["frac_u"]) & np.isfinite(r["frac_v"])
@@ -194,7 +209,17 @@ def xy_error_maps(results: pd.DataFrame, grid: CircularGrid, *, square: float = 
     frac = np.where(usable.to_numpy()[:, None], r[["frac_u", "frac_v"]].to_numpy(float), np.nan)
     white = r["square_white"].astype(str).str.lower().isin(["true", "1"]).to_numpy()
     un = unwrap_squares(r[["x", "y"]].to_numpy(float), frac, white, square, rotation_guess=rotation_guess)
+    if (sx, sy) != (1.0, 1.0):
+        un.board = un.board * np.array([sx, sy])
+        ok_rows = (un.flags == "") & np.isfinite(un.board).all(axis=1)
+        un.transform = fit_rigid(un.board[ok_rows], r[["x", "y"]].to_numpy(float)[ok_rows])
     phys = un.transform.machine_from_board(un.board)
+    if positions_path is not None:
+        table = pd.DataFrame({"point": r["point"], "cycle": r["cycle"], "board_u": un.board[:, 0],
+                              "board_v": un.board[:, 1], "machine_x": phys[:, 0], "machine_y": phys[:, 1],
+                              "square_i": un.index[:, 0], "square_j": un.index[:, 1],
+                              "flag": np.where(r["flag"].astype(str) != "", r["flag"].astype(str), un.flags)})
+        atomic_write(positions_path, table.to_csv(index=False, float_format="%.9g"))
     good = (un.flags == "") & np.isfinite(phys).all(axis=1)
     n = len(pts)
     dev = {a: np.full(n, np.nan) for a in "xy"}
@@ -224,7 +249,7 @@ def xy_error_maps(results: pd.DataFrame, grid: CircularGrid, *, square: float = 
             dev[a][p] = pts[p, k] - mean[k]
             spread[a][p] = phys[use, k].std(ddof=1) if use.size > 1 else 0.0
         flags[p] = "outlier" if rejected[p] else ""
-    m = {"datum": un.transform.to_dict(), "grid": grid.to_dict(), "square": square,
+    m = {"datum": un.transform.to_dict(), "grid": grid.to_dict(), "square": square, "board_scale": [sx, sy],
          "unwrap_flags": {str(k): int(v) for k, v in zip(*np.unique(un.flags[un.flags != ""], return_counts=True))}}
     m.update(meta or {})
     maps = tuple(ErrorMap(a, pts, dev[a], spread[a], count, rejected, flags.copy(), dict(m), physical.copy())

@@ -168,3 +168,33 @@ def test_xy_fit_grid_schemes_invert_the_forward_map():
         assert np.abs(landed - t[:, :2]).max() < tol, scheme
     fx, fy = fit_xy(ex, ey, "bilinear")
     assert fx.name == "bilinear"
+
+
+def test_board_print_scale_is_corrected_from_the_rulers(tmp_path):
+    """Ground truth: a board printed 3 % short in y (the paper's) makes the uncorrected map
+    wrong by ~3 % of y; entering the ruler's scale per axis removes it."""
+    from pkmcal.sim import OracleCompensation
+    from pkmcal.sim.camera import BoardSpec, camera_for_world
+    from pkmcal.vision.datum import fit_rigid
+
+    rig = open_sim_rig("paper_like")
+    rig.camera = camera_for_world(rig.world, board=BoardSpec(print_scale=(1.0, 0.97)), seed=5)
+    grid = CircularGrid(80.0, 20.0)
+    run_xy_scan(rig, tmp_path / "s", grid, cycles=1, progress=False)
+    truth = OracleCompensation(rig.world, directions=(0, 0, 0)).physical_from_command(grid.points)[:, :2]
+
+    def worst(board_scale):
+        ex, ey, T = load_xy_maps(tmp_path / "s", board_scale=board_scale, progress=False)
+        al = fit_rigid(ex.physical[:, :2], truth)
+        return np.abs(al.machine_from_board(ex.physical[:, :2]) - truth).max(), T
+
+    raw, T_raw = worst((1.0, 1.0))
+    fixed, T_fixed = worst((1.0, 0.97))
+    assert raw > 1.0          # ~3 % of 80 mm, less what the rigid alignment absorbs
+    assert fixed < 0.05
+    # the similarity scale of the datum fit shows the misprint (half of 3 %, averaged over x and y)
+    assert T_fixed.scale - T_raw.scale == pytest.approx(0.015, abs=0.004)
+    pos = pd.read_csv(tmp_path / "s" / "xy_positions.csv")
+    assert {"board_u", "board_v", "machine_x", "machine_y", "flag"} <= set(pos.columns)
+    with pytest.raises(ValueError, match="board_scale"):
+        load_xy_maps(tmp_path / "s", board_scale=(97.0, 100.0), progress=False)
