@@ -117,15 +117,9 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
         raise ValueError("the rig has no indicator; the z scan needs one")
     rig.check_grid(grid)
     plan = z_plan(grid, cycles, directions, s.datum_touches)
-    identity = {"procedure": "z-scan", "grid": grid.to_dict(), "points": grid.size, "cycles": int(cycles),
-                "directions": directions, "settings": s.to_dict(), "machine": rig.name,
-                "compensation": _comp_name(compensation)}
-    meta = {"rig": rig.info, "readings_planned": len(plan)}
-    meta.update(info or {})
-    session = Session.open(session_path, kind=kind, columns=Z_COLUMNS, identity=identity, info=meta,
-                           resume=resume)
-    done = session.done(["phase", "cycle", "seq"])
-    todo = [p for p in plan if (p[0], p[1], p[3]) not in done]
+    session, todo = _open_scan(rig, session_path, grid, plan, Z_COLUMNS, kind, resume, info,
+                               procedure="z-scan", cycles=int(cycles), directions=directions,
+                               settings=s.to_dict(), compensation=_comp_name(compensation))
     machine = CompensatedMachine(rig.machine, compensation) if compensation is not None else rig.machine
     points = grid.points
     up = np.array([0.0, 0.0, s.retreat])
@@ -154,6 +148,20 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
     session.finish(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
     session.close()
     return session
+
+
+def _open_scan(rig: Rig, session_path, grid: CircularGrid, plan: list, columns: list, kind: str, resume: bool,
+               info: dict | None, **identity) -> tuple[Session, list]:
+    """Open (or resume) a scan's session; return it with the stops still to do.
+
+    ``identity`` (procedure, cycles, settings, compensation, ...) must match on
+    resume, with the grid and the machine: a session belongs to one plan."""
+    ident = {"procedure": identity.pop("procedure"), "grid": grid.to_dict(), "points": grid.size,
+             **identity, "machine": rig.name}
+    meta = {"rig": rig.info, "readings_planned": len(plan), **(info or {})}
+    session = Session.open(session_path, kind=kind, columns=columns, identity=ident, info=meta, resume=resume)
+    done = session.done(["phase", "cycle", "seq"])
+    return session, [p for p in plan if (p[0], p[1], p[3]) not in done]
 
 
 def _add_time(session: Session, seconds: float) -> float:
@@ -256,16 +264,10 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
     rig.check_grid(grid)
     plan = xy_plan(grid, cycles, directions)
     active = compensation if compensation is not None else z_compensation
-    identity = {"procedure": "xy-scan", "grid": grid.to_dict(), "points": grid.size, "cycles": int(cycles),
-                "directions": directions, "settings": s.to_dict(), "machine": rig.name,
-                "camera": {"width": int(rig.camera.width), "height": int(rig.camera.height)},
-                "compensation": _comp_name(active)}
-    meta = {"rig": rig.info, "readings_planned": len(plan)}
-    meta.update(info or {})
-    session = Session.open(session_path, kind=kind, columns=XY_COLUMNS, identity=identity, info=meta,
-                           resume=resume)
-    done = session.done(["phase", "cycle", "seq"])
-    todo = [p for p in plan if (p[0], p[1], p[3]) not in done]
+    session, todo = _open_scan(rig, session_path, grid, plan, XY_COLUMNS, kind, resume, info,
+                               procedure="xy-scan", cycles=int(cycles), directions=directions,
+                               settings=s.to_dict(), compensation=_comp_name(active),
+                               camera={"width": int(rig.camera.width), "height": int(rig.camera.height)})
     machine = CompensatedMachine(rig.machine, active) if active is not None else rig.machine
     points = grid.points
     root = Path(session.path)
