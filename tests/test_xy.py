@@ -198,3 +198,35 @@ def test_board_print_scale_is_corrected_from_the_rulers(tmp_path):
     assert {"board_u", "board_v", "machine_x", "machine_y", "flag"} <= set(pos.columns)
     with pytest.raises(ValueError, match="board_scale"):
         load_xy_maps(tmp_path / "s", board_scale=(97.0, 100.0), progress=False)
+
+
+def test_measurement_does_not_depend_on_the_loose_camera_pose():
+    """Ground truth: with the camera mount shaken 10 times harder than the default (2 mm,
+    2 degrees at every stop) the spot is located as well as with a rigid mount."""
+    import dataclasses
+
+    from pkmcal.sim.camera import CameraSpec, camera_for_world
+    from pkmcal.vision.measure import measure_point
+
+    errors = {}
+    for label, shift, tilt in (("rigid", 0.0, 0.0), ("loose", 2.0, 2.0)):
+        rig = open_sim_rig("paper_like")
+        spec = dataclasses.replace(CameraSpec(), jitter_shift=shift, jitter_tilt=tilt)
+        cam = camera_for_world(rig.world, camera=spec, seed=11)
+        err = []
+        for p in CircularGrid(60.0, 30.0).points:
+            rig.machine.move_to(p)
+            rig.machine.wait_until_stopped()
+            rig.machine.set_output("laser", 1)
+            laser = cam.grab()
+            rig.machine.set_output("laser", 0)
+            rig.machine.set_output("leds", 1)
+            led = cam.grab()
+            rig.machine.set_output("leds", 0)
+            m = measure_point(laser, led, intrinsics=cam.intrinsics, square=10.0)
+            true = np.mod(cam.true_spot_board(), 10.0)
+            d = np.abs(m.fraction - true)
+            err.append(np.minimum(d, 10.0 - d).max())   # fractions wrap at the square side
+        errors[label] = (float(np.mean(err)), float(np.max(err)))
+    for label, (mean, mx) in errors.items():
+        assert mean < 0.006 and mx < 0.02, errors
