@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pkmcal.calibration import (load_xy_maps, load_z_map, table2_rows, verify_xy, xyz_compensation,
@@ -45,7 +46,8 @@ def main():
         run_z_scan(rig, tmp / "z", grid, cycles=args.cycles, directions="blocks", progress=False)
         zmap = load_z_map(tmp / "z")
         intr = calibrate_camera(render_calibration_views(rig.camera.spec, 15, (9, 6), 3.0,
-                                                         np.random.default_rng(1)), (9, 6), 3.0)
+                                                         np.random.default_rng(1)), (9, 6), 3.0,
+                                flags=cv2.CALIB_FIX_K3)
         run_xy_scan(rig, tmp / "xy", grid, cycles=args.cycles, directions="blocks",
                     z_compensation=z_compensation(zmap, "cubic"), progress=False)
         walls["xy_scan_s"] = time.perf_counter() - t

@@ -155,15 +155,16 @@ def xyz_compensation(emap_x: ErrorMap, emap_y: ErrorMap, emap_z: ErrorMap | None
 
 def load_xy_maps(session_path, *, square: float = 10.0, board_scale=(1.0, 1.0), intrinsics=None,
                  detector: str = "opencv", locator: str = "weighted", image_axes: str = "x+y-",
-                 reprocess: bool = False, executor=None, exclude=(), progress: bool = True):
+                 reprocess: bool = False, executor=None, exclude=(), progress: bool = True, positions_path=None):
     """Process (or re-read) an x-y session and build its Delta x^d and Delta y^d maps.
 
     The image processing results are kept in the session (``xy_results.csv``);
     they are reused unless ``reprocess=True``. ``exclude`` lists grid points
     the user flagged in the image review: they are left out of the maps.
-    ``board_scale`` is the print scale per axis from the board's rulers. The
-    absolute board and machine position of every reading is written into the
-    session as ``xy_positions.csv``.
+    ``board_scale`` is the print scale per axis from the board's rulers.
+    ``positions_path`` (e.g. ``<session>/xy_positions.csv``) receives the
+    absolute board and machine position of every reading; by default nothing
+    is written, so reading a recorded session never changes it.
 
     Returns
     -------
@@ -183,7 +184,7 @@ def load_xy_maps(session_path, *, square: float = 10.0, board_scale=(1.0, 1.0), 
             "measurement_time_s": session.metadata.get("info", {}).get("measurement_time_s"),
             "detector": detector, "locator": locator}
     return xy_error_maps(results, grid, square=square, board_scale=board_scale, exclude=exclude, meta=meta,
-                         positions_path=Path(session_path) / "xy_positions.csv")
+                         positions_path=positions_path)
 
 
 def verify_xy(rig, compensation, grid: CircularGrid, session_path, *, cycles: int = 1, square: float = 10.0,
@@ -206,8 +207,9 @@ def verify_xy(rig, compensation, grid: CircularGrid, session_path, *, cycles: in
     run_xy_scan(rig, session_path, grid, cycles=cycles, directions="alternate", compensation=compensation,
                 resume=resume, progress=progress, kind="xy-verification")
     maps = load_xy_maps(session_path, square=square, board_scale=board_scale, intrinsics=intrinsics,
-                        detector=detector, locator=locator,
-                        image_axes=image_axes, reprocess=True, executor=executor, progress=progress)
+                        detector=detector, locator=locator, image_axes=image_axes, reprocess=True,
+                        executor=executor, progress=progress,
+                        positions_path=Path(session_path) / "xy_positions.csv")
     if not keep_images:
         shutil.rmtree(Path(session_path) / "images", ignore_errors=True)
     return maps

@@ -71,11 +71,15 @@ class DemoResult:
 
 def _camera_intrinsics(rig, out: Path, seed: int):
     """Calibrate the simulated camera from views of a small chessboard, as an operator would."""
+    import cv2
+
     from .vision.intrinsics import calibrate_camera, render_calibration_views
 
     views = render_calibration_views(rig.camera.spec, n_views=15, pattern_size=(9, 6), square=3.0,
                                      rng=np.random.default_rng(seed))
-    intr = calibrate_camera(views, pattern_size=(9, 6), square=3.0)
+    # k3 fixed: the views do not reach the image corners, where a free k3 is unconstrained
+    # (0.03 px RMS on the views, yet pixels off by 10 px in the corners).
+    intr = calibrate_camera(views, pattern_size=(9, 6), square=3.0, flags=cv2.CALIB_FIX_K3)
     intr.save(out / "camera_intrinsics.json")
     return intr
 
@@ -167,7 +171,7 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
         timings["wall_xy_scan_s"] = time.perf_counter() - t
         t = time.perf_counter()
         ex, ey, datum = load_xy_maps(sessions / "xy", square=square, intrinsics=intr, reprocess=True,
-                                     progress=progress)
+                                     progress=progress, positions_path=sessions / "xy" / "xy_positions.csv")
         timings["wall_xy_processing_s"] = time.perf_counter() - t
         timings["sim_xy_scan_s"] = float(ex.meta.get("measurement_time_s") or 0.0)
         rows += [table2_rows(ex, "before", "none"), table2_rows(ey, "before", "none")]

@@ -20,7 +20,9 @@ where the squares meet, is the spot where it looks to be, did a stop go wrong
 - :class:`ReviewFlags` keeps the points the reviewer leaves out of the fit in
   a small JSON file *beside* the session (the raw session is never edited);
   its :attr:`~ReviewFlags.points` go to
-  ``pkmcal.calibration.load_xy_maps(..., exclude=...)``.
+  ``pkmcal.calibration.load_xy_maps(..., exclude=...)``;
+- :class:`ReviewBrowser` puts it all in an ipywidgets browser (a live kernel
+  is needed to click through; everything it draws can be drawn without one).
 
 Drawing functions return :class:`matplotlib.figure.Figure` objects built
 without pyplot and never print.
@@ -45,7 +47,7 @@ from .vision.corners import Corners, DetectionFailure, detect_corners_opencv, de
 from .vision.measure import LocalMeasurement, measure_point
 
 __all__ = ["PointReview", "review_point", "rectify", "draw_review", "review_quality", "ReviewFlags",
-           "REVIEW_FORMAT"]
+           "ReviewBrowser", "REVIEW_FORMAT"]
 
 REVIEW_FORMAT = "pkmcal.review/1"
 
@@ -522,3 +524,148 @@ class ReviewFlags:
 
     def __repr__(self) -> str:
         return f"ReviewFlags({str(self.path)!r}, excluded={self.points})"
+
+
+class ReviewBrowser:
+    """An ipywidgets browser over the stops of an x-y session, with buttons to flag points.
+
+    A dropdown picks the grid point (flagged ones are marked), a slider the
+    cycle, toggle buttons the corner detector (the paper's draws its fitted
+    lines); each change redraws :func:`draw_review` and the quality figures.
+    "Leave out" and "take back" change ``flags`` (saved at once). Interaction
+    needs a live kernel; :meth:`show` does the same drawing without one.
+
+    Parameters
+    ----------
+    session_path : path
+        The x-y session, with its images.
+    flags : ReviewFlags
+        Where the points left out are kept.
+    intrinsics, square, image_axes, locator
+        As for :func:`review_point`.
+    detector : {"opencv", "paper"}
+        Initial detector.
+
+    Attributes
+    ----------
+    widget : ipywidgets.VBox
+        What to display (the browser displays itself as this widget, too).
+    review : PointReview or None
+        The stop shown last.
+    figure : Figure
+        The figure redrawn on every change.
+    """
+
+    def __init__(self, session_path, flags: ReviewFlags, *, intrinsics=None, square: float = 10.0,
+                 detector: str = "opencv", locator: str = "weighted", image_axes: str = "x+y-"):
+        import ipywidgets as w
+
+        from .xyprocess import RESULTS_FILE, load_xy_results
+
+        self.session_path = Path(session_path)
+        self.flags = flags
+        self.options = {"intrinsics": intrinsics, "square": float(square), "locator": locator,
+                        "image_axes": image_axes}
+        rec = Session.load(self.session_path).records()
+        self.results = (load_xy_results(self.session_path) if (self.session_path / RESULTS_FILE).is_file()
+                        else None)
+        self._where = (rec.drop_duplicates("point").set_index("point")[["x", "y"]].sort_index())
+        cycles = sorted(int(c) for c in rec["cycle"].unique())
+        self.figure = Figure(figsize=(9.6, 3.9), layout="constrained")
+        self.review: PointReview | None = None
+        self.point = w.Dropdown(options=self._point_options(), description="grid point",
+                                layout=w.Layout(width="30em"))
+        self.cycle = w.IntSlider(value=cycles[0], min=cycles[0], max=cycles[-1], description="cycle",
+                                 disabled=len(cycles) == 1)
+        self.detector = w.ToggleButtons(options=["opencv", "paper"], value=detector, description="corners")
+        self.note = w.Text(placeholder="why (e.g. dust on the board, smeared spot)", description="note",
+                           layout=w.Layout(width="30em"))
+        self.leave_out = w.Button(description="leave out of the fit", button_style="warning", icon="ban")
+        self.take_back = w.Button(description="take back", icon="undo")
+        self.status = w.HTML()
+        self.quality = w.HTML()
+        self.out = w.Output()
+        self._quiet = False          # set while the browser itself changes a control
+        for control in (self.point, self.cycle, self.detector):
+            control.observe(self._changed, names="value")
+        self.leave_out.on_click(lambda _b: self._set_flag(True))
+        self.take_back.on_click(lambda _b: self._set_flag(False))
+        self.widget = w.VBox([w.HBox([self.point, self.cycle]), self.detector,
+                              w.HBox([self.note, self.leave_out, self.take_back]), self.status,
+                              w.HBox([self.out, self.quality])])
+
+    def _stored_flag(self, point: int) -> str:
+        if self.results is None:
+            return ""
+        f = self.results.loc[(self.results["point"] == point) & (self.results["flag"] != ""), "flag"]
+        return str(f.iloc[0]) if len(f) else ""
+
+    def _point_options(self) -> list[tuple[str, int]]:
+        out = []
+        for p, (x, y) in self._where.iterrows():
+            marks = [m for m in (self._stored_flag(int(p)), "left out" if int(p) in self.flags.notes else "") if m]
+            out.append((f"{int(p)}  ({x:g}, {y:g}) mm" + (f"  [{', '.join(marks)}]" if marks else ""), int(p)))
+        return out
+
+    def _set_flag(self, leave_out: bool) -> None:
+        p = int(self.point.value)
+        if leave_out:
+            self.flags.flag(p, self.note.value)
+        else:
+            self.flags.unflag(p)
+        keep = self.point.value
+        self._quiet = True
+        try:
+            self.point.options = self._point_options()
+            self.point.value = keep
+        finally:
+            self._quiet = False
+        self._status()
+
+    def _changed(self, _change) -> None:
+        if not self._quiet:
+            self.show()
+
+    def _status(self) -> None:
+        left = ", ".join(f"{p} ({n})" if n else str(p) for p, n in self.flags.notes.items()) or "none"
+        self.status.value = f"left out of the fit: {left} &nbsp; <small>({self.flags.path})</small>"
+
+    def show(self, point: int | None = None, cycle: int | None = None) -> Figure:
+        """Draw a stop (default: the one selected) into the figure and the output widget; returns the figure."""
+        import html
+
+        from IPython.display import display
+
+        self._quiet = True
+        try:
+            if point is not None:
+                self.point.value = int(point)
+            if cycle is not None:
+                self.cycle.value = int(cycle)
+        finally:
+            self._quiet = False
+        self.review = review_point(self.session_path, int(self.point.value), int(self.cycle.value),
+                                   detector=self.detector.value, results=self.results, **self.options)
+        draw_review(self.review, fig=self.figure)
+        q = review_quality(self.review)
+        rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(_fmt_quality(v))}</td></tr>"
+                       for k, v in q.items())
+        self.quality.value = f"<table style='font-size:85%; max-width:22em'>{rows}</table>"
+        self._status()
+        self.out.clear_output(wait=True)
+        with self.out:
+            display(self.figure)
+        return self.figure
+
+    def _ipython_display_(self):
+        from IPython.display import display
+
+        if self.review is None:
+            self.show()
+        display(self.widget)
+
+
+def _fmt_quality(v) -> str:
+    if isinstance(v, float):
+        return "" if np.isnan(v) else f"{v:.4g}"
+    return str(v)

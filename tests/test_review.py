@@ -100,7 +100,7 @@ def test_the_dark_stop_is_flagged_with_its_reason(session, dark_point):
     fig = draw_review(r)
     texts = [t.get_text() for t in fig.axes[2].texts]
     assert any("dark" in t for t in texts), texts
-    assert "dark_image" in fig._suptitle.get_text()
+    assert "dark_image" in fig.get_suptitle()
 
 
 def test_review_without_results_table_still_reports_the_failure(session, dark_point, tmp_path):
@@ -184,3 +184,28 @@ def test_review_flags_persist_and_feed_the_map(session, dark_point, tmp_path):
         ReviewFlags(bad)
     with pytest.raises(ValueError, match="negative"):
         again.flag(-1)
+
+
+def test_browser_draws_switches_and_flags_without_a_frontend(session, dark_point, tmp_path):
+    from pkmcal.review import ReviewBrowser
+
+    folder, intr = session
+    flags = ReviewFlags(tmp_path / "review.json", session=folder)
+    b = ReviewBrowser(folder, flags, intrinsics=intr)
+    labels = dict((p, lab) for lab, p in b.point.options)
+    assert len(labels) == GRID.size and "dark_image" in labels[dark_point]
+    fig = b.show(dark_point)
+    assert fig is b.figure and b.review.point == dark_point and b.review.flag == "dark_image"
+    assert "dark_image" in b.quality.value
+    good = _good_point(folder, dark_point)
+    b.point.value = good                       # what the dropdown does: redraws
+    assert b.review.point == good and b.review.measurement is not None
+    b.detector.value = "paper"
+    assert b.review.detector == "paper" and b.review.corners.lines
+    b.note.value = "smeared"
+    b.leave_out.click()
+    assert flags.points == [good] and ReviewFlags(flags.path).notes == {good: "smeared"}
+    assert "left out" in dict((p, lab) for lab, p in b.point.options)[good] and str(good) in b.status.value
+    assert b.point.value == good
+    b.take_back.click()
+    assert flags.points == [] and ReviewFlags(flags.path).points == []

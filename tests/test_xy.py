@@ -184,7 +184,8 @@ def test_board_print_scale_is_corrected_from_the_rulers(tmp_path):
     truth = OracleCompensation(rig.world, directions=(0, 0, 0)).physical_from_command(grid.points)[:, :2]
 
     def worst(board_scale):
-        ex, ey, T = load_xy_maps(tmp_path / "s", board_scale=board_scale, progress=False)
+        ex, ey, T = load_xy_maps(tmp_path / "s", board_scale=board_scale, progress=False,
+                                 positions_path=tmp_path / "s" / "xy_positions.csv")
         al = fit_rigid(ex.physical[:, :2], truth)
         return np.abs(al.machine_from_board(ex.physical[:, :2]) - truth).max(), T
 
@@ -230,3 +231,31 @@ def test_measurement_does_not_depend_on_the_loose_camera_pose():
         errors[label] = (float(np.mean(err)), float(np.max(err)))
     for label, (mean, mx) in errors.items():
         assert mean < 0.006 and mx < 0.02, errors
+
+
+def test_a_dim_spot_on_a_black_square_is_found_under_room_light():
+    """Ground truth: with a weaker laser and more room light, white squares in the laser
+    image outshine a spot on a black square; the LED image predicts the board's share of
+    the laser image, and the spot is still found, and found right."""
+    from pkmcal.sim.camera import LightSpec, camera_for_world
+    from pkmcal.vision.measure import measure_point
+
+    rig = open_sim_rig("paper_like")
+    cam = camera_for_world(rig.world, lights=LightSpec(laser_power=0.8, ambient=0.1), seed=3)
+    on_black, errs = 0, []
+    for p in CircularGrid(30.0, 7.5).points:
+        rig.machine.move_to(p)
+        rig.machine.wait_until_stopped()
+        rig.machine.set_output("laser", 1)
+        laser = cam.grab()
+        rig.machine.set_output("laser", 0)
+        rig.machine.set_output("leds", 1)
+        led = cam.grab()
+        rig.machine.set_output("leds", 0)
+        true = cam.true_spot_board()
+        on_black += not cam.board.is_white(np.floor(true / 10.0).astype(int))
+        m = measure_point(laser, led, intrinsics=cam.intrinsics)
+        d = np.abs(m.fraction - np.mod(true, 10.0))
+        errs.append(np.minimum(d, 10.0 - d).max())
+    assert on_black >= 5
+    assert max(errs) < 0.05

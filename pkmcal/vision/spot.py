@@ -198,6 +198,31 @@ def _find_spot(gray: np.ndarray, border: int) -> _Coarse:
     return _Coarse(peak_xy=peak_xy, peak=float(pmax), background=bg, noise=noise, sigma=max(sigma, 1.5))
 
 
+def _find_spot_on_residual(gray: np.ndarray, led: np.ndarray, border: int) -> _Coarse:
+    """Find a dim spot (on a black square) where the board itself is brighter.
+
+    Under room light the white squares of the laser image can outshine a spot on
+    a black square, and the search above latches onto a sliver of white at the
+    edge. The LED image predicts the board's part of the laser image,
+    ``a + b * led`` (a, b from the dark and the bright LED pixels); what is left
+    is the spot alone.
+    """
+    step = 4
+    g = gray[::step, ::step].astype(np.float32)
+    l_small = led[::step, ::step].astype(np.float32)
+    mid = float(np.median(l_small))
+    dark, bright = l_small < mid, l_small >= mid
+    ld, lb = float(np.median(l_small[dark])), float(np.median(l_small[bright]))
+    gd, gb = float(np.median(g[dark])), float(np.median(g[bright]))
+    b = (gb - gd) / (lb - ld) if lb - ld > 5 else 0.0
+    a = gd - b * ld
+    resid = gray.astype(np.float32) - (a + b * led.astype(np.float32))
+    co = _find_spot(np.clip(resid + 10.0, 0, 255).astype(np.uint8), border)
+    px, py = int(co.peak_xy[0]), int(co.peak_xy[1])
+    return _Coarse(peak_xy=co.peak_xy, peak=float(gray[py, px]), background=float(a + b * float(led[py, px])),
+                   noise=co.noise, sigma=co.sigma)
+
+
 def _roi(co: _Coarse, shape, k: float = 3.5, pad: int = 4):
     h, w = shape
     r = int(np.ceil(k * co.sigma)) + pad
@@ -562,7 +587,12 @@ def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250
         if led.shape != gray.shape:
             raise DetectionFailure("wrong_size", f"laser image {gray.shape} and LED image {led.shape} differ "
                                    "in size; pass the two images of one grid point")
-    co = _find_spot(gray, border)
+    try:
+        co = _find_spot(gray, border)
+    except DetectionFailure:
+        if led is None:
+            raise
+        co = _find_spot_on_residual(gray, led, border)
     x0, x1, y0, y1 = _roi(co, gray.shape)
     quality = {"background": co.background, "noise": co.noise}
     full = gray[y0:y1, x0:x1].astype(np.float64)
