@@ -15,8 +15,8 @@ Prints one JSON line. On images rendered in memory by the simulated camera
 - the black-square bias: on a board *with* the reflectance bias, the error of
   each locator over spots placed within 0.3 mm of a black/white edge: the
   threshold locator, the weighted one (default free ellipse) and the weighted
-  one with ``spot_shape="round"`` (own target for the weighted: max <= 0.015 mm,
-  the bias-free bound).
+  one with ``spot_shape="round"`` (target: the best locator's error at most
+  0.01 mm on those spots; the default's mean, its bias, too).
 """
 
 import json
@@ -173,8 +173,10 @@ def main():
         "default_per_point_le_5ms": t_default * 1e3 <= 5.0,
         "weighted_mean_le_0.003mm": loc_w["mean"] <= 0.003,
         "weighted_max_le_0.015mm": loc_w["max"] <= 0.015,
-        "weighted_black_square_max_le_0.015mm": bias["weighted"]["max"] <= 0.015,
-        "weighted_round_spot_black_square_max_le_0.015mm": bias["weighted_round_spot"]["max"] <= 0.015,
+        # issue 3: the black-square bias of the best locator at most 0.01 mm (the threshold's bumps: tenths)
+        "best_locator_black_square_max_le_0.01mm": min(bias["weighted"]["max"],
+                                                       bias["weighted_round_spot"]["max"]) <= 0.01,
+        "default_locator_black_square_mean_le_0.01mm": bias["weighted"]["mean"] <= 0.01,
     }
     print(json.dumps({
         "benchmark": "vision", "points": N_POINTS, "edge_points": N_EDGE, "image_px": [cam.width, cam.height],
