@@ -31,7 +31,7 @@ from .session import Session
 from .workspace import CircularGrid, cycle_plan
 
 __all__ = ["Z_COLUMNS", "ZScanSettings", "IndicatorRangeError", "z_plan", "run_z_scan", "datum_index",
-           "session_grid", "XY_COLUMNS", "XYScanSettings", "xy_plan", "run_xy_scan"]
+           "session_grid", "XY_COLUMNS", "XYScanSettings", "xy_plan", "run_xy_scan", "take_image_pair"]
 
 Z_COLUMNS = ["phase", "cycle", "direction", "seq", "point", "x", "y", "z", "reading", "t_sim", "t_wall"]
 
@@ -295,13 +295,7 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
             p = points[point]
             machine.move_to(p)
             machine.wait_until_stopped()
-            machine.set_output(s.led_output, 0.0)
-            machine.set_output(s.laser_output, 1.0)
-            laser = _grab(rig, point, p, "laser")
-            machine.set_output(s.laser_output, 0.0)
-            machine.set_output(s.led_output, 1.0)
-            led = _grab(rig, point, p, "LED")
-            machine.set_output(s.led_output, 0.0)
+            laser, led = take_image_pair(machine, rig.camera, s, where=(point, p))
             flush()
             folder = root / "images" / f"c{cycle:02d}"
             folder.mkdir(parents=True, exist_ok=True)
@@ -342,15 +336,47 @@ def _comp_name(comp):
     return out
 
 
-def _grab(rig: Rig, point: int, p: np.ndarray, which: str) -> np.ndarray:
+def take_image_pair(machine, camera, settings: XYScanSettings | None = None, *, where=None):
+    """The two images of one stop: laser on and LEDs off, then laser off and LEDs on.
+
+    Parameters
+    ----------
+    machine : Machine
+        Switches the outputs (the paper switches the light sources from the controller).
+    camera : Camera
+    settings : XYScanSettings, optional
+        The output names.
+    where : (int, (3,) array), optional
+        Grid point index and position, named in the error if the camera fails.
+
+    Returns
+    -------
+    (laser image, LED image), each (height, width) uint8.
+    """
+    s = settings or XYScanSettings()
+    machine.set_output(s.led_output, 0.0)
+    machine.set_output(s.laser_output, 1.0)
+    laser = _grab(camera, where, "laser")
+    machine.set_output(s.laser_output, 0.0)
+    machine.set_output(s.led_output, 1.0)
+    led = _grab(camera, where, "LED")
+    machine.set_output(s.led_output, 0.0)
+    return laser, led
+
+
+def _grab(camera, where, which: str) -> np.ndarray:
     from .drivers.base import DeviceError
 
+    at = ""
+    if where is not None:
+        point, p = where
+        at = f" at grid point {point} ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})"
     try:
-        img = rig.camera.grab()
+        img = camera.grab()
     except DeviceError as exc:
-        raise DeviceError(f"{exc} (grabbing the {which} image at grid point {point} "
-                          f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})); check the camera, then resume the session") from None
+        raise DeviceError(f"{exc} (grabbing the {which} image{at}); check the camera, then resume the "
+                          "session") from None
     if img is None:
-        raise DeviceError(f"the camera returned no frame for the {which} image at grid point {point} "
-                          f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}); check the camera, then resume the session")
+        raise DeviceError(f"the camera returned no frame for the {which} image{at}; check the camera, then "
+                          "resume the session")
     return img

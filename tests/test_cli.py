@@ -4,7 +4,6 @@ import pandas as pd
 import pytest
 
 from pkmcal.cli import main
-from pkmcal.session import SessionMismatchError
 
 TABLE2 = ["direction", "stage", "scheme", "mean_abs", "max_abs", "points"]
 

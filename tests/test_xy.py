@@ -9,7 +9,7 @@ import pytest
 
 from pkmcal.calibration import fit_xy, load_xy_maps, xyz_compensation
 from pkmcal.drivers import DeviceError, open_sim_rig
-from pkmcal.procedures import XY_COLUMNS, run_xy_scan
+from pkmcal.procedures import XY_COLUMNS, run_xy_scan, take_image_pair
 from pkmcal.session import Session, SessionMismatchError
 from pkmcal.workspace import CircularGrid
 from pkmcal.xyprocess import load_xy_results, process_xy_session, xy_error_maps
@@ -218,12 +218,7 @@ def test_measurement_does_not_depend_on_the_loose_camera_pose():
         for p in CircularGrid(60.0, 30.0).points:
             rig.machine.move_to(p)
             rig.machine.wait_until_stopped()
-            rig.machine.set_output("laser", 1)
-            laser = cam.grab()
-            rig.machine.set_output("laser", 0)
-            rig.machine.set_output("leds", 1)
-            led = cam.grab()
-            rig.machine.set_output("leds", 0)
+            laser, led = take_image_pair(rig.machine, cam)
             m = measure_point(laser, led, intrinsics=cam.intrinsics, square=10.0)
             true = np.mod(cam.true_spot_board(), 10.0)
             d = np.abs(m.fraction - true)
@@ -246,12 +241,7 @@ def test_a_dim_spot_on_a_black_square_is_found_under_room_light():
     for p in CircularGrid(30.0, 7.5).points:
         rig.machine.move_to(p)
         rig.machine.wait_until_stopped()
-        rig.machine.set_output("laser", 1)
-        laser = cam.grab()
-        rig.machine.set_output("laser", 0)
-        rig.machine.set_output("leds", 1)
-        led = cam.grab()
-        rig.machine.set_output("leds", 0)
+        laser, led = take_image_pair(rig.machine, cam)
         true = cam.true_spot_board()
         on_black += not cam.board.is_white(np.floor(true / 10.0).astype(int))
         m = measure_point(laser, led, intrinsics=cam.intrinsics)
