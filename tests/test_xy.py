@@ -249,3 +249,40 @@ def test_a_dim_spot_on_a_black_square_is_found_under_room_light():
         errs.append(np.minimum(d, 10.0 - d).max())
     assert on_black >= 5
     assert max(errs) < 0.05
+
+
+def test_xy_scan_killed_with_sigkill_resumes_without_gaps_or_duplicates(tmp_path):
+    """A scan killed part-way (SIGKILL, no cleanup) resumes: every stop once, each record
+    naming two complete, readable images."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    folder = tmp_path / "s"
+    script = (
+        "from pkmcal.drivers import open_sim_rig\n"
+        "from pkmcal.procedures import run_xy_scan\n"
+        "from pkmcal.workspace import CircularGrid\n"
+        f"run_xy_scan(open_sim_rig('paper_like'), {str(folder)!r}, CircularGrid(40.0, 15.0), cycles=2,\n"
+        "            directions='alternate', progress=False)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    records = folder / "records.csv"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        if records.is_file() and records.read_text().count("\n") > 8:
+            break
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = Session.load(folder).records()
+    assert 0 < len(partial) < GRID.size * 2
+    rig = open_sim_rig("paper_like")
+    run_xy_scan(rig, folder, GRID, cycles=2, directions="alternate", progress=False, resume=True)
+    rec = Session.load(folder).records()
+    assert len(rec) == GRID.size * 2
+    assert not rec.duplicated(["cycle", "seq"]).any()
+    for name in pd.concat([rec["laser_png"], rec["led_png"]]):
+        img = cv2.imread(str(folder / name), cv2.IMREAD_UNCHANGED)
+        assert img is not None and img.shape == (875, 700), name
