@@ -286,3 +286,30 @@ def test_xy_scan_killed_with_sigkill_resumes_without_gaps_or_duplicates(tmp_path
     for name in pd.concat([rec["laser_png"], rec["led_png"]]):
         img = cv2.imread(str(folder / name), cv2.IMREAD_UNCHANGED)
         assert img is not None and img.shape == (875, 700), name
+
+
+def test_a_spot_lost_in_room_light_is_refused_not_misplaced():
+    """Ground truth: with a laser too weak for the room light, spots on black squares are
+    lost in the board's light; the measurement then says so (spot_not_found) instead of
+    returning a patch of white square a few mm away."""
+    from pkmcal.sim.camera import LightSpec, camera_for_world
+    from pkmcal.vision.corners import DetectionFailure
+    from pkmcal.vision.measure import measure_point
+
+    rig = open_sim_rig("paper_like")
+    cam = camera_for_world(rig.world, lights=LightSpec(laser_power=0.4, ambient=0.12), seed=3)
+    refused, errs = 0, []
+    for p in CircularGrid(60.0, 10.0).points:
+        rig.machine.move_to(p)
+        rig.machine.wait_until_stopped()
+        laser, led = take_image_pair(rig.machine, cam)
+        try:
+            m = measure_point(laser, led, intrinsics=cam.intrinsics)
+        except DetectionFailure as exc:
+            assert exc.reason == "spot_not_found"
+            refused += 1
+            continue
+        d = np.abs(m.fraction - np.mod(cam.true_spot_board(), 10.0))
+        errs.append(np.minimum(d, 10.0 - d).max())
+    assert refused > 10
+    assert max(errs) < 1.0   # never a spot in the wrong place (square side 10 mm)

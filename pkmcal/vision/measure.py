@@ -153,6 +153,25 @@ def _board_jacobian(H: np.ndarray, intrinsics, xy: np.ndarray) -> np.ndarray:
     return np.column_stack([(b[0] - b[1]) / 2.0, (b[2] - b[3]) / 2.0])
 
 
+def _check_spot_size(spot: Spot, corners) -> None:
+    """Refuse a "spot" that is no laser spot: a blob as large as a good part of a square.
+
+    With a weak laser and strong room light a spot on a black square can sink into
+    the board's own light; the search then returns a patch of white square, far
+    larger than any laser spot. Better no answer than a wrong one.
+    """
+    spacing = float(corners.quality.get("spacing_px", np.nan)) if corners.quality else np.nan
+    if not np.isfinite(spacing):
+        return
+    sigma = float(spot.quality.get("sigma_px", 0.0)) if getattr(spot, "quality", None) else 0.0
+    if spot.area_px > 0.1 * spacing ** 2 or sigma > 0.2 * spacing:
+        raise DetectionFailure(
+            "spot_not_found",
+            f"no clear laser spot: the brightest blob covers {spot.area_px:.0f} px (sigma {sigma:.0f} px), "
+            f"a good part of a square ({spacing:.0f} px a side); the spot is lost in the board's light. "
+            "Raise the laser power or darken the room for the laser image")
+
+
 def measure_point(laser_image, led_image, *, intrinsics=None, square: float = 10.0, detector: str = "opencv",
                   locator: str = "weighted", image_axes: str = "x+y-", expected_shape=None, border: int = 12,
                   seed_homography: np.ndarray | None = None, spot_shape="free") -> LocalMeasurement:
@@ -284,6 +303,7 @@ def measure_point(laser_image, led_image, *, intrinsics=None, square: float = 10
         spot: Spot = locate_spot_weighted(laser, led, border=border, shape=shape_in_image)
     else:
         spot = locate_spot_threshold(laser, border=border)
+    _check_spot_size(spot, corners)
     spot_px = np.asarray(spot.center_px, dtype=float)
     spot_u = intrinsics.undistort_points(spot_px[None, :])[0] if intrinsics is not None else spot_px
     spot_local = _apply_h(H, spot_u)[0]
