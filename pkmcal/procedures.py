@@ -142,11 +142,9 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
                             "t_wall": time.time()})
             m.move_to(p + up)
     except BaseException:
-        session.update_info(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
-        session.close()
+        _close_scan(session, rig.clock.now() - t_start, finished=False)
         raise
-    session.finish(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
-    session.close()
+    _close_scan(session, rig.clock.now() - t_start, finished=True)
     return session
 
 
@@ -162,6 +160,16 @@ def _open_scan(rig: Rig, session_path, grid: CircularGrid, plan: list, columns: 
     session = Session.open(session_path, kind=kind, columns=columns, identity=ident, info=meta, resume=resume)
     done = session.done(["phase", "cycle", "seq"])
     return session, [p for p in plan if (p[0], p[1], p[3]) not in done]
+
+
+def _close_scan(session: Session, seconds: float, *, finished: bool) -> None:
+    """Add this run's measurement time to the session, mark it finished if it is, close it."""
+    total = _add_time(session, seconds)
+    if finished:
+        session.finish(measurement_time_s=total)
+    else:
+        session.update_info(measurement_time_s=total)
+    session.close()
 
 
 def _add_time(session: Session, seconds: float) -> float:
@@ -312,12 +320,10 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
         except Exception:
             pass  # the images of the last stop did not make it: that stop is taken again on resume
         writer.shutdown()
-        session.update_info(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
-        session.close()
+        _close_scan(session, rig.clock.now() - t_start, finished=False)
         raise
     writer.shutdown()
-    session.finish(measurement_time_s=_add_time(session, rig.clock.now() - t_start))
-    session.close()
+    _close_scan(session, rig.clock.now() - t_start, finished=True)
     return session
 
 
