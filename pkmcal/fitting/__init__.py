@@ -35,6 +35,17 @@ SCHEMES: dict[str, Callable[..., Fitter]] = {
     "bicubic": BicubicGridFitter,
 }
 
+# How each stored scheme name is rebuilt (fitter_from_dict); "cubic" and
+# "polyN" are matched by pattern below.
+_FROM_DICT: dict[str, Callable[[dict], Fitter]] = {
+    "bilinear": BilinearGridFitter.from_dict,
+    "bicubic": BicubicGridFitter.from_dict,
+}
+
+# --- firmware-style meshes (mesh.py) ---
+
+# --- scattered-data, Gaussian-process and model-based schemes ---
+
 
 def make_fitter(name: str, **kwargs) -> Fitter:
     """A new, unfitted fitter of the named scheme.
@@ -74,9 +85,7 @@ def fitter_from_dict(d: dict) -> Fitter:
     scheme = d["scheme"]
     if isinstance(scheme, str) and re.fullmatch(r"cubic|poly\d*", scheme):
         return PolynomialFitter.from_dict(d)
-    if scheme == "bilinear":
-        return BilinearGridFitter.from_dict(d)
-    if scheme == "bicubic":
-        return BicubicGridFitter.from_dict(d)
+    if isinstance(scheme, str) and scheme in _FROM_DICT:
+        return _FROM_DICT[scheme](d)
     raise ValueError(f"unknown fitting scheme {scheme!r}; known schemes: "
                      f"{', '.join(sorted(SCHEMES))} (and 'polyN' for a degree-N polynomial)")
