@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .compensation import Compensation, Region
-from .errormap import ErrorMap, deviation_stats, z_error_map
+from .errormap import ErrorMap, default_setup, deviation_stats, z_error_map
 from .fitting import Fitter, make_fitter
 from .fitting.grid import _GridFitter
 from .procedures import ZScanSettings, run_z_scan, session_grid
@@ -88,9 +88,14 @@ def verify_z(rig, compensation, grid: CircularGrid, session_path, *, cycles: int
     return load_z_map(session_path)
 
 
-def table2_rows(emap: ErrorMap, stage: str, scheme: str) -> dict:
-    """One Table II row (direction, stage, scheme, mean_abs, max_abs, points)."""
-    return {"direction": emap.direction, "stage": stage, "scheme": scheme,
+def table2_rows(emap: ErrorMap, stage: str, scheme: str, setup: str | None = None) -> dict:
+    """One Table II row (setup, direction, stage, scheme, mean_abs, max_abs, points).
+
+    ``setup`` defaults to the indicator for z and the camera-laser setup for x and y;
+    pass ``"engraving"`` for maps from an engraved sheet.
+    """
+    return {"setup": setup or default_setup(emap.direction), "direction": emap.direction, "stage": stage,
+            "scheme": scheme,
             **deviation_stats(emap.deviation[emap.usable])}
 
 

@@ -20,9 +20,19 @@ import pandas as pd
 
 from ._atomic import atomic_write
 
-__all__ = ["ErrorMap", "z_error_map", "deviation_stats", "table2_frame", "TABLE2_COLUMNS"]
+__all__ = ["ErrorMap", "z_error_map", "deviation_stats", "table2_frame", "TABLE2_COLUMNS", "SETUPS",
+           "default_setup"]
 
-TABLE2_COLUMNS = ["direction", "stage", "scheme", "mean_abs", "max_abs", "points"]
+TABLE2_COLUMNS = ["setup", "direction", "stage", "scheme", "mean_abs", "max_abs", "points"]
+"""Columns of the tidy Table II. ``setup`` is the measurement: "indicator" (z), "camera_laser" (x, y)
+or "engraving" (x, y from the engraved and scanned sheet)."""
+
+SETUPS = ("indicator", "camera_laser", "engraving")
+
+
+def default_setup(direction: str) -> str:
+    """The setup that measures a direction in the paper: the indicator for z, the camera-laser for x and y."""
+    return "indicator" if direction == "z" else "camera_laser"
 
 
 @dataclass
@@ -207,8 +217,15 @@ def table2_frame(rows) -> pd.DataFrame:
     Parameters
     ----------
     rows : iterable of dict
-        Each with direction, stage ("before"/"after"), scheme, mean_abs, max_abs, points.
+        Each with direction, stage ("before"/"after"), scheme, mean_abs, max_abs, points, and
+        optionally setup (default: :func:`default_setup` of the direction).
     """
-    df = pd.DataFrame(list(rows), columns=TABLE2_COLUMNS)
+    rows = [dict(r) for r in rows]
+    for r in rows:
+        if not r.get("setup"):
+            r["setup"] = default_setup(r["direction"])
+        if r["setup"] not in SETUPS:
+            raise ValueError(f"Table II row {r}: setup must be one of {SETUPS}, got {r['setup']!r}")
+    df = pd.DataFrame(rows, columns=TABLE2_COLUMNS)
     df["points"] = df["points"].astype(int)
     return df

@@ -151,7 +151,18 @@ def test_table2_frame_columns():
             {"direction": "z", "stage": "after", "scheme": "cubic", "mean_abs": 0.005, "max_abs": 0.06,
              "points": 8161}]
     df = table2_frame(rows)
-    assert list(df.columns) == TABLE2_COLUMNS == ["direction", "stage", "scheme", "mean_abs", "max_abs", "points"]
+    assert list(df.columns) == TABLE2_COLUMNS == ["setup", "direction", "stage", "scheme", "mean_abs", "max_abs",
+                                                  "points"]
+    assert df["setup"].tolist() == ["indicator", "indicator"]
     assert df["points"].dtype.kind == "i"
     assert df["points"].tolist() == [2053, 8161]
     assert df.loc[1, "scheme"] == "cubic"
+
+
+def test_table2_frame_setup_default_and_check():
+    rows = [{"direction": "x", "stage": "before", "scheme": "none", "mean_abs": 0.6, "max_abs": 2.0, "points": 3},
+            {"setup": "engraving", "direction": "x", "stage": "before", "scheme": "none", "mean_abs": 0.6,
+             "max_abs": 2.0, "points": 3}]
+    assert table2_frame(rows)["setup"].tolist() == ["camera_laser", "engraving"]
+    with pytest.raises(ValueError, match="setup must be one of"):
+        table2_frame([{**rows[0], "setup": "ruler"}])
