@@ -59,6 +59,8 @@ __all__ = [
     "figure_deviation",
     "figure_6",
     "figure_7",
+    "figure_8",
+    "figure_9",
 ]
 
 DIRECTIONS = ("x", "y", "z")
@@ -373,9 +375,10 @@ def _workspace_circle(xy: np.ndarray, center: Any, radius: float | None) -> tupl
     return c, r
 
 
-def _direction_title(d: str, *, calibrated: bool, unit: str) -> str:
+def _direction_title(d: str, *, calibrated: bool, unit: str, subscript: str = "") -> str:
     sym = rf"\hat {d}" if calibrated else d
-    return rf"$\Delta {sym}^d$ [{unit}]"
+    sub = f"_{{{subscript}}}" if subscript else ""
+    return rf"$\Delta {sym}{sub}^d$ [{unit}]"
 
 
 # ----------------------------------------------------------------------------
@@ -683,7 +686,8 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
                      fitted_by_direction: Mapping[str, Any] | None = None, title: str | None = None,
                      kind: str = "map", calibrated: bool = False, unit: str = "mm",
                      radius: float | None = None, center=None, max_edge: float | None = None,
-                     panel_size: tuple[float, float] | None = None, style: bool = True) -> Figure:
+                     panel_size: tuple[float, float] | None = None, style: bool = True,
+                     subscript: str = "") -> Figure:
     """One panel per direction of the measured deviations, optionally with fits.
 
     The top row holds one panel per direction given, in x, y, z order.  If
@@ -694,8 +698,9 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
 
     Parameters
     ----------
-    points_xy : (N, 2) array_like
-        Grid point positions (x, y) [mm], shared by all directions.
+    points_xy : (N, 2) array_like, or mapping of {"x", "y", "z"} to (N_d, 2) array_like
+        Grid point positions (x, y) [mm], shared by all directions, or one array per
+        direction when the directions were measured on different grids.
     values_by_direction : mapping of {"x", "y", "z"} to (N,) array_like
         Deviations ``Δx^d``, ``Δy^d``, ``Δz^d`` [unit]; NaN values are dropped
         per direction.
@@ -719,6 +724,9 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
         (2.45, 2.05) for surfaces.
     style : bool, optional
         Build the figure inside :func:`publication_style` (default True).
+    subscript : str, optional
+        Subscript of the panel symbols, e.g. ``"v"`` for the engraving verification
+        (``Δx_v^d``, Figures 8 and 9).
 
     Returns
     -------
@@ -743,7 +751,14 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
     missing = [d for d in fdirs if d not in dirs]
     if missing:
         raise ValueError(f"fitted_by_direction has directions without measured values: {missing}")
-    xy = np.asarray(points_xy, dtype=float)
+    if isinstance(points_xy, Mapping):
+        absent = [d for d in dirs if d not in points_xy]
+        if absent:
+            raise ValueError(f"points_xy is given per direction but has no points for {absent}")
+        xy_of = {d: np.asarray(points_xy[d], dtype=float) for d in dirs}
+    else:
+        shared = np.asarray(points_xy, dtype=float)
+        xy_of = {d: shared for d in dirs}
     vals = {d: values_by_direction[d] for d in dirs}
     ncols, nrows = len(dirs), 2 if fdirs else 1
     if panel_size is None:
@@ -756,8 +771,9 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
                      layout="compressed" if kind == "map" else "constrained")
         sub = {"projection": "3d"} if kind == "surface" else {}
         for j, d in enumerate(dirs):
+            xy = xy_of[d]
             ax = fig.add_subplot(nrows, ncols, j + 1, label=f"panel:{d}", **sub)
-            ttl = _direction_title(d, calibrated=calibrated, unit=unit)
+            ttl = _direction_title(d, calibrated=calibrated, unit=unit, subscript=subscript)
             if kind == "map":
                 plot_deviation_map(ax, xy, vals[d], title=ttl, unit=unit, radius=radius,
                                    center=center, max_edge=max_edge)
@@ -777,7 +793,7 @@ def figure_deviation(points_xy, values_by_direction: Mapping[str, Any], *,
                     raise ValueError(f"fitted_by_direction[{d!r}] must have shape ({xy.shape[0]},), "
                                      f"got {f.shape}")
                 resid = np.asarray(vals[d], dtype=float) - f
-                sym = rf"\hat {d}" if calibrated else d
+                sym = (rf"\hat {d}" if calibrated else d) + (f"_{{{subscript}}}" if subscript else "")
                 plot_deviation_map(fax, xy, resid, unit=unit, radius=radius, center=center,
                                    max_edge=max_edge,
                                    title=rf"$\Delta {sym}^d$ $-$ fit [{unit}]")
@@ -837,3 +853,35 @@ def figure_7(points_xy, deviations: Mapping[str, Any], *, kind: str = "surface",
     """
     kwargs.setdefault("title", "Measurement after calibration")
     return figure_deviation(points_xy, deviations, kind=kind, calibrated=True, **kwargs)
+
+
+def figure_8(points_xy, deviations: Mapping[str, Any], **kwargs: Any) -> Figure:
+    """The paper's Figure 8: engraving verification before calibration, ``Δx_v^d``, ``Δy_v^d``.
+
+    Parameters
+    ----------
+    points_xy : (N, 2) array_like
+        Nominal engraved grid points [mm] (machine frame).
+    deviations : mapping of {"x", "y"} to (N,) array_like
+        Deviation of each engraved point, nominal minus found after registration [mm]
+        (:func:`pkmcal.engraving.engraving_error_maps`); NaN for points not found.
+    **kwargs
+        Passed to :func:`figure_deviation` (``kind="surface"`` for the paper's 3-D style).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    kwargs.setdefault("title", "Engraving verification before calibration")
+    kwargs.setdefault("kind", "map")
+    return figure_deviation(points_xy, deviations, calibrated=False, subscript="v", **kwargs)
+
+
+def figure_9(points_xy, deviations: Mapping[str, Any], **kwargs: Any) -> Figure:
+    """The paper's Figure 9: engraving verification after calibration, ``Δx̂_v^d``, ``Δŷ_v^d``.
+
+    Parameters as :func:`figure_8`, for the sheet engraved with compensation.
+    """
+    kwargs.setdefault("title", "Engraving verification after calibration")
+    kwargs.setdefault("kind", "map")
+    return figure_deviation(points_xy, deviations, calibrated=True, subscript="v", **kwargs)

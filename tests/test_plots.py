@@ -441,3 +441,27 @@ def test_figure_6_and_7(grid, deviations, fitted):
     assert titles == [r"$\Delta \hat x^d$ [mm]", r"$\Delta \hat y^d$ [mm]", r"$\Delta \hat z^d$ [mm]"]
     f7m = figure_7(grid, {"z": deviations["z"]}, kind="map")
     assert len(_panels(f7m)) == 1 and _panels(f7m)[0].name == "rectilinear"
+
+
+def test_figure_deviation_points_per_direction(grid, deviations):
+    coarse = grid[::3]
+    fig = figure_deviation({"x": grid, "y": grid, "z": coarse},
+                           {"x": deviations["x"], "y": deviations["y"], "z": deviations["z"][::3]})
+    assert [ax.get_label() for ax in _panels(fig)] == ["panel:x", "panel:y", "panel:z"]
+    with pytest.raises(ValueError, match="no points for"):
+        figure_deviation({"x": grid}, {"x": deviations["x"], "z": deviations["z"]})
+    with pytest.raises(ValueError, match=r"shape \(N,\)"):
+        figure_deviation({"x": grid, "z": coarse}, {"x": deviations["x"], "z": deviations["z"]})
+
+
+def test_figures_8_and_9_engraving(grid, deviations):
+    xy_dev = {"x": deviations["x"], "y": deviations["y"]}
+    f8 = plots.figure_8(grid, xy_dev)
+    f9 = plots.figure_9(grid, xy_dev)
+    assert [ax.get_label() for ax in _panels(f8)] == ["panel:x", "panel:y"]
+    titles8 = [ax.get_title() for ax in _panels(f8)]
+    titles9 = [ax.get_title() for ax in _panels(f9)]
+    assert titles8[0].startswith(r"$\Delta x_{v}^d$") and titles9[1].startswith(r"$\Delta \hat y_{v}^d$")
+    assert "before" in f8._suptitle.get_text() and "after" in f9._suptitle.get_text()
+    f9s = plots.figure_9(grid, xy_dev, kind="surface")
+    assert len(_panels(f9s)) == 2
