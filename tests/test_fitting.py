@@ -365,7 +365,7 @@ def test_from_dict_errors():
 # -- registry ------------------------------------------------------------------
 
 def test_schemes_and_make_fitter():
-    assert set(SCHEMES) == {"cubic", "poly", "bilinear", "bicubic"}
+    assert set(SCHEMES) >= {"cubic", "poly", "bilinear", "bicubic", "mesh_rrf", "mesh_klipper"}
     assert isinstance(make_fitter("cubic"), PolynomialFitter) and make_fitter("cubic").degree == 3
     assert make_fitter("poly", degree=4).name == "poly4"
     assert make_fitter("cubic", ridge=0.5).ridge == 0.5

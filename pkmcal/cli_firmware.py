@@ -1,0 +1,123 @@
+"""``pkmcal firmware export|import``: z maps to and from RepRapFirmware and Klipper."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["add_parser"]
+
+_RRF_DEFAULT_MAX = 441
+
+
+def _load_source(path: str):
+    """A Compensation (JSON) or a z error map (CSV with its .json sidecar)."""
+    from .compensation import Compensation
+    from .errormap import ErrorMap
+
+    p = Path(path)
+    if p.suffix.lower() == ".csv":
+        return ErrorMap.load(p)
+    return Compensation.load(p)
+
+
+def _export(args) -> int:
+    from .firmware import write_klipper_mesh, write_rrf_heightmap
+
+    src = _load_source(args.map)
+    if args.format == "rrf":
+        if args.count is not None or args.profile is not None or args.algo is not None or args.pps is not None:
+            raise ValueError("--count, --profile, --algo and --pps are Klipper options; for --format rrf give "
+                             "the node spacing with --spacing MM")
+        mesh = write_rrf_heightmap(args.output, src, spacing=args.spacing, radius=args.radius,
+                                   extrapolate=args.extrapolate, max_points=args.max_points or _RRF_DEFAULT_MAX)
+        load = f'G29 S1 P"{Path(args.output).name}"  (copy the file to 0:/sys/ on the controller)'
+    else:
+        if args.spacing is not None or args.max_points is not None:
+            raise ValueError("--spacing and --max-points are RepRapFirmware options; for --format klipper give "
+                             "the number of nodes per axis with --count N")
+        pps = (2, 2) if args.pps is None else args.pps
+        mesh = write_klipper_mesh(args.output, src, profile=args.profile or "pkmcal", x_count=args.count,
+                                  radius=args.radius, extrapolate=args.extrapolate, algo=args.algo, mesh_pps=pps)
+        load = (f"paste {args.output} into printer.cfg (see the comment at its top), restart, then "
+                f"BED_MESH_PROFILE LOAD={args.profile or 'pkmcal'}")
+    ny, nx = mesh.shape
+    stored = mesh.values[mesh.has_value]
+    print(f"{args.output}: {args.format} mesh of {nx} x {ny} nodes, x {mesh.x[0]:g}..{mesh.x[-1]:g} mm, "
+          f"y {mesh.y[0]:g}..{mesh.y[-1]:g} mm; {int(mesh.measured.sum())} from the map, "
+          f"{int((~mesh.measured).sum())} padded/unprobed; z offsets {stored.min():+.3f}..{stored.max():+.3f} mm")
+    print(f"load it: {load}")
+    print("only z: x-y corrections cannot go into a firmware mesh; apply them by rewriting the G-code")
+    return 0
+
+
+def _import(args) -> int:
+    from .firmware import read_firmware_mesh
+
+    mesh = read_firmware_mesh(args.file, profile=args.profile, format=args.format)
+    emap = mesh.to_error_map()
+    emap.save(args.output)
+    dev = emap.deviation[emap.usable]
+    ny, nx = mesh.shape
+    name = f" profile {mesh.profile!r}" if mesh.profile else ""
+    print(f"{args.output}: z error map from {mesh.format}{name} of {args.file}: {nx} x {ny} nodes, "
+          f"{int(emap.usable.sum())} measured, {int(np.sum(emap.flags == 'padded'))} padded, "
+          f"{int(np.sum(emap.flags == 'unprobed'))} unprobed (masked); deviation {dev.min():+.3f}..{dev.max():+.3f} mm")
+    print(f"metadata in {args.output}.json")
+    return 0
+
+
+
+def _pps(text: str) -> tuple[int, int]:
+    import argparse
+
+    try:
+        parts = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--pps takes N or NX,NY (whole numbers), got {text!r}") from None
+    if len(parts) not in (1, 2) or min(parts) < 0:
+        raise argparse.ArgumentTypeError(f"--pps takes N or NX,NY (whole numbers >= 0), got {text!r}")
+    return (parts[0], parts[-1])
+
+
+def add_parser(sub) -> None:
+    """Register ``pkmcal firmware`` on the subparsers of the main parser."""
+    f = sub.add_parser("firmware", help="export the z map to RepRapFirmware/Klipper, or import a firmware mesh",
+                       description="Firmware bed meshes hold z offsets only (one per x-y node); x-y corrections "
+                                   "cannot be stored in them and go through G-code rewriting.")
+    fs = f.add_subparsers(dest="firmware_command", required=True)
+
+    e = fs.add_parser("export", help="write the z map of a saved compensation as a firmware mesh",
+                      description="Sample the z correction (the value the firmware adds to z) on the firmware's "
+                                  "mesh and write a RepRapFirmware heightmap.csv or a Klipper [bed_mesh] block.")
+    e.add_argument("--map", required=True, metavar="FILE",
+                   help="compensation JSON (pkmcal Compensation.save), or a z error map CSV")
+    e.add_argument("--format", required=True, choices=["rrf", "klipper"], help="target firmware")
+    e.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
+    e.add_argument("--spacing", type=float, metavar="MM",
+                   help="rrf: node spacing [mm] (default: 21 nodes across, or the map's lattice)")
+    e.add_argument("--max-points", type=int, default=None, metavar="N",
+                   help=f"rrf: largest map the controller takes (default {_RRF_DEFAULT_MAX}; 961 on some Duet 3)")
+    e.add_argument("--radius", type=float, metavar="MM",
+                   help="round bed: rrf writes nodes beyond the radius about the origin as unprobed; klipper "
+                        "pads nodes beyond it from the mesh centre")
+    e.add_argument("--count", type=int, metavar="N", help="klipper: nodes per axis (default 21)")
+    e.add_argument("--profile", metavar="NAME", help="klipper: profile name (default pkmcal)")
+    e.add_argument("--algo", choices=["lagrange", "bicubic"], help="klipper: interpolation (default: Klipper's "
+                   "choice for the mesh size)")
+    e.add_argument("--pps", type=_pps, metavar="N[,N]", help="klipper: mesh_pps (default 2,2)")
+    e.add_argument("--extrapolate", action="store_true",
+                   help="also write the fit outside the calibrated region (default: such nodes are unprobed "
+                        "(rrf) or padded (klipper))")
+
+    e.set_defaults(func=_export)
+
+    i = fs.add_parser("import", help="read a heightmap.csv or a Klipper printer.cfg profile into a z error map",
+                      description="Write the firmware's mesh as a pkmcal z error map CSV (and its .json sidecar); "
+                                  "Klipper's round-bed padding and RRF's unprobed points are kept but masked.")
+    i.add_argument("file", metavar="FILE", help="heightmap.csv, printer.cfg or a [bed_mesh NAME] block")
+    i.add_argument("--profile", metavar="NAME", help="Klipper profile (default: the only one, else 'default')")
+    i.add_argument("--format", choices=["rrf", "klipper"], help="skip the format recognition")
+    i.add_argument("-o", "--output", required=True, metavar="map.csv", help="error map CSV to write")
+    i.set_defaults(func=_import)
