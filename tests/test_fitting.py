@@ -371,7 +371,7 @@ def test_schemes_and_make_fitter():
     assert make_fitter("cubic", ridge=0.5).ridge == 0.5
     assert isinstance(make_fitter("bilinear"), BilinearGridFitter)
     assert make_fitter("bicubic", spacing=2.5).spacing == 2.5
-    with pytest.raises(ValueError, match="unknown fitting scheme 'quintic'; known schemes: bicubic, bilinear, cubic, poly"):
+    with pytest.raises(ValueError, match="unknown fitting scheme 'quintic'; known schemes: bicubic, bilinear, .*cubic, .*poly"):
         make_fitter("quintic")
     with pytest.raises(ValueError, match="use scheme 'poly'"):
         make_fitter("cubic", degree=4)

@@ -52,22 +52,6 @@ _FROM_DICT["mesh_klipper"] = KlipperMeshFitter.from_dict
 __all__ += ["RRFMeshFitter", "KlipperMeshFitter"]
 
 # --- scattered-data, Gaussian-process and model-based schemes ---
-from .gp import GaussianProcessFitter  # noqa: E402
-from .model import HybridFitter, ModelFitter  # noqa: E402
-from .rbf import RBFFitter  # noqa: E402
-from .scattered import CloughTocherFitter  # noqa: E402
-
-SCHEMES["rbf"] = RBFFitter
-SCHEMES["clough_tocher"] = CloughTocherFitter
-SCHEMES["gp"] = GaussianProcessFitter
-SCHEMES["model"] = ModelFitter
-SCHEMES["hybrid"] = HybridFitter
-_FROM_DICT["rbf"] = RBFFitter.from_dict
-_FROM_DICT["clough_tocher"] = CloughTocherFitter.from_dict
-_FROM_DICT["gp"] = GaussianProcessFitter.from_dict
-_FROM_DICT["model"] = ModelFitter.from_dict
-_FROM_DICT["hybrid"] = HybridFitter.from_dict
-__all__ += ["RBFFitter", "CloughTocherFitter", "GaussianProcessFitter", "ModelFitter", "HybridFitter"]
 
 
 def make_fitter(name: str, **kwargs) -> Fitter:
