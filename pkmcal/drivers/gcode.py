@@ -1,0 +1,857 @@
+"""G-code motion controllers: Marlin, RepRapFirmware and Klipper over a byte stream.
+
+:class:`GcodeController` implements the :class:`~pkmcal.drivers.Machine`
+Protocol over any pyserial-like transport (a USB serial port, Klipper's
+``/tmp/printer`` pseudo-terminal, ``socket://host:port``). The protocol is
+the strict ping-pong every host uses: send one line, wait for its ``ok``.
+
+What the driver guarantees:
+
+- **every wait has a timeout**: a reply that never comes raises
+  :class:`~pkmcal.drivers.DeviceError` naming the command and the timeout;
+  ``busy:`` keep-alive lines extend the wait (the firmware is alive), up to
+  ``move_timeout`` in total;
+- **line numbers and checksums** (Marlin, RepRapFirmware): every line is sent
+  as ``N<n> <command>*<xor>`` after ``M110 N0``; a ``Resend: n`` (or ``rs n``)
+  request re-sends from line *n* at most ``max_resends`` times per command;
+- **firmware errors** (``Error:...``, Klipper ``!! ...``, an unknown command)
+  raise :class:`FirmwareError` carrying the firmware's own message verbatim; a
+  halt (``Printer halted``, Klipper ``Shutdown``, an M112) leaves the controller
+  refusing every further command until it is reconnected;
+- **readings only after a real stop**: :meth:`GcodeController.wait_until_stopped`
+  sends ``M400`` (finish all moves) and returns only on its ``ok``;
+- **envelope**: every move target is checked against the rig's
+  :class:`~pkmcal.drivers.safety.Envelope` *before* anything is written;
+- **emergency stop**: a ``KeyboardInterrupt`` while the driver waits and the
+  machine may be moving sends ``M112`` at once and re-raises. It goes as a
+  bare line, without line number or checksum: Marlin's emergency parser
+  (``EMERGENCY_PARSER`` in Configuration_adv.h; without it M112 waits behind
+  the queued commands), RepRapFirmware and Klipper act on it as it arrives.
+
+A driver that has lost step with the firmware (a timeout, an interrupted wait)
+refuses further commands: close it and open it again.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from functools import reduce
+
+import numpy as np
+
+from .base import DeviceError
+from .safety import Envelope
+
+__all__ = ["GcodeController", "FirmwareError", "Dialect", "DIALECTS", "get_dialect", "OutputSpec",
+           "parse_outputs", "output_command", "template_regex", "checksum", "numbered_line", "parse_position",
+           "format_number"]
+
+_POLL = 0.05          # transport read timeout [s]: how often a wait checks its deadline
+_HISTORY = 64         # numbered lines kept for resend requests
+
+
+class FirmwareError(DeviceError):
+    """The firmware reported an error.
+
+    Attributes
+    ----------
+    firmware_message : str
+        The firmware's own line, verbatim (e.g. ``"!! Must home axis first: ..."``).
+    command : str or None
+        The command it answered.
+    halted : bool
+        The firmware has stopped (halt, shutdown, emergency stop): it must be
+        reset before the machine can move again.
+    """
+
+    def __init__(self, message: str, firmware_message: str, *, command: str | None = None, halted: bool = False):
+        super().__init__(message)
+        self.firmware_message = firmware_message
+        self.command = command
+        self.halted = halted
+
+
+# ---------------------------------------------------------------------------- dialects
+
+@dataclass(frozen=True)
+class Dialect:
+    """What differs between firmwares on the wire.
+
+    name : ``"marlin"``, ``"reprap"`` or ``"klipper"``.
+    line_numbers : default for ``N<n> ... *<xor>`` framing.
+    ok_after_resend : the firmware acknowledges a line it rejected with an
+        ``ok`` after its resend request (Marlin's ``Resend: n`` then ``ok``;
+        RepRapFirmware answers its internal ``M998`` with ``rs n`` then ``ok``);
+        the driver swallows that ``ok`` so that the next one belongs to the
+        re-sent line.
+    pin_output : how a digital/PWM output is switched: ``"m42_255"`` (Marlin
+        ``M42 P<pin> S<0-255>``), ``"m42_1"`` (RRF ``M42 P<port> S<0-1>``, ports
+        created with ``M950``) or ``"set_pin"`` (Klipper ``SET_PIN``).
+    """
+
+    name: str
+    label: str
+    line_numbers: bool
+    ok_after_resend: bool
+    pin_output: str
+
+
+DIALECTS: dict[str, Dialect] = {
+    "marlin": Dialect("marlin", "Marlin", line_numbers=True, ok_after_resend=True, pin_output="m42_255"),
+    "reprap": Dialect("reprap", "RepRapFirmware", line_numbers=True, ok_after_resend=True, pin_output="m42_1"),
+    "klipper": Dialect("klipper", "Klipper", line_numbers=False, ok_after_resend=False, pin_output="set_pin"),
+}
+_ALIASES = {"rrf": "reprap", "reprapfirmware": "reprap", "duet": "reprap"}
+
+
+def get_dialect(dialect) -> Dialect:
+    """The :class:`Dialect` of a name (``marlin``, ``reprap``/``rrf``, ``klipper``) or a Dialect."""
+    if isinstance(dialect, Dialect):
+        return dialect
+    key = str(dialect).strip().lower()
+    key = _ALIASES.get(key, key)
+    if key not in DIALECTS:
+        raise ValueError(f"unknown G-code dialect {dialect!r}; use one of {sorted(DIALECTS)} (or 'rrf')")
+    return DIALECTS[key]
+
+
+# ---------------------------------------------------------------------------- formatting
+
+def checksum(text: str) -> int:
+    """XOR of the bytes of ``text`` (the RepRap line checksum)."""
+    return reduce(lambda a, b: a ^ b, text.encode("ascii"), 0)
+
+
+def numbered_line(n: int, command: str) -> str:
+    """``N<n> <command>*<checksum>``: a line with number and checksum."""
+    body = f"N{int(n)} {command}"
+    return f"{body}*{checksum(body)}"
+
+
+def format_number(value: float, decimals: int = 3) -> str:
+    """A number rounded to ``decimals`` without trailing zeros (``10`` , ``0.5``, ``-1.25``)."""
+    s = f"{round(float(value), decimals) + 0.0:.{decimals}f}"
+    if "." in s:
+        s = s.rstrip("0").rstrip(".")
+    return "0" if s in ("-0", "") else s
+
+
+def _coord(value: float, decimals: int) -> str:
+    return f"{round(float(value), decimals) + 0.0:.{decimals}f}"
+
+
+_POS_RE = re.compile(r"X:\s*(-?\d+(?:\.\d*)?)\s+Y:\s*(-?\d+(?:\.\d*)?)\s+Z:\s*(-?\d+(?:\.\d*)?)")
+
+
+def parse_position(lines) -> np.ndarray | None:
+    """The first ``X:.. Y:.. Z:..`` position (3,) [mm] in an ``M114`` reply, or None.
+
+    Accepts Marlin (``X:0.00 Y:0.00 Z:0.00 E:0.00 Count X:0 ...``),
+    RepRapFirmware (``X:0.000 Y:0.000 Z:0.000 E:0.000 Count 0 0 0 Machine ...``)
+    and Klipper (``X:0.000 Y:0.000 Z:0.000 E:0.000``).
+    """
+    if isinstance(lines, str):
+        lines = [lines]
+    for line in lines:
+        m = _POS_RE.search(line)
+        if m:
+            return np.array([float(g) for g in m.groups()])
+    return None
+
+
+# ---------------------------------------------------------------------------- outputs
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """How one named output (``"laser"``, ``"leds"``) is switched.
+
+    kind : ``"pin"`` (M42 / SET_PIN), ``"spindle"`` (``M3 S..`` / ``M5``) or
+        ``"template"`` (a G-code line with a placeholder).
+    pin : Marlin pin number, RRF pin name (``"out3"``), Klipper ``output_pin``
+        name, or the template.
+    port : RRF GPIO port number (``M42 P<port>``).
+    create : RRF: send ``M950 P<port> C"<pin>"`` at connect.
+    s_max : spindle: the ``S`` value of full power (``M3 S<s_max>``).
+    """
+
+    name: str
+    kind: str
+    pin: object = None
+    port: int | None = None
+    create: bool = False
+    s_max: float = 255.0
+
+
+_PLACEHOLDERS = {"value": 1.0, "pwm": 255.0, "percent": 100.0}
+
+
+def _is_template(spec) -> bool:
+    return isinstance(spec, str) and "{" in spec
+
+
+def _check_template(where: str, text: str) -> str:
+    text = text.strip()
+    names = re.findall(r"\{(\w*)\}", text)
+    if (not names or any(n not in _PLACEHOLDERS for n in names) or text.count("{") != len(names)
+            or text.count("}") != len(names) or "\n" in text or ";" in text or not text.isascii()):
+        raise ValueError(f"{where}: a G-code template must be one line holding {{value}} (0..1), {{pwm}} (0..255) "
+                         f"or {{percent}} (0..100), e.g. \"M106 P1 S{{pwm}}\"; got {text!r}")
+    return text
+
+
+def template_regex(template: str) -> tuple[re.Pattern, str]:
+    """A regular expression matching the commands a template makes, and its placeholder name."""
+    name = re.findall(r"\{(\w*)\}", template)[0]
+    parts = re.split(r"\{\w*\}", template)
+    return re.compile(r"(-?\d+(?:\.\d*)?)".join(re.escape(p) for p in parts), re.IGNORECASE), name
+
+
+def _is_spindle(spec) -> bool:
+    if isinstance(spec, str):
+        return spec.strip().upper() in ("M3", "M3/M5", "SPINDLE")
+    if isinstance(spec, dict):
+        return str(spec.get("mode", "")).strip().upper() in ("M3", "M3/M5", "SPINDLE")
+    return False
+
+
+def parse_outputs(dialect, outputs: dict | None) -> dict[str, OutputSpec]:
+    """Output settings of a rig file -> :class:`OutputSpec` by name.
+
+    Per dialect (``name = spec``):
+
+    - Marlin: a pin number, ``laser = 4`` (``M42 P4 S0-255``);
+    - RepRapFirmware: a pin name, ``laser = "out3"`` (ports numbered 0, 1, ...
+      in order and created with ``M950 P<port> C"out3"`` at connect), or
+      ``{port = 5, pin = "out3"}``, or ``{port = 5}`` for a port config.g creates;
+    - Klipper: an ``[output_pin NAME]`` name, ``laser = "laser"`` (``SET_PIN``);
+    - any dialect: ``"M3"`` or ``{mode = "M3", s_max = 1000}``: laser power by
+      ``M3 S<value*s_max>`` and ``M5`` (Marlin LASER_FEATURE, RRF laser mode);
+    - any dialect: a G-code template with ``{value}`` (0..1), ``{pwm}``
+      (0..255) or ``{percent}`` (0..100), e.g. ``leds = "M106 P1 S{pwm}"``
+      (LEDs on a fan output) or ``"SET_LED LED=ring WHITE={value}"`` (Klipper).
+
+    Raises
+    ------
+    ValueError
+        Naming the output and the expected form.
+    """
+    d = get_dialect(dialect)
+    if outputs is None:
+        return {}
+    if not isinstance(outputs, dict):
+        raise ValueError(f"outputs must map output names ('laser', 'leds') to pin settings, got "
+                         f"{type(outputs).__name__}")
+    specs: dict[str, OutputSpec] = {}
+    used_ports = {int(s["port"]) for s in outputs.values() if isinstance(s, dict) and "port" in s
+                  and not _is_spindle(s) and isinstance(s["port"], (int, float, str)) and str(s["port"]).isdigit()}
+    next_port = 0
+    for name, spec in outputs.items():
+        name = str(name)
+        where = f"output '{name}' ({d.label})"
+        if _is_template(spec):
+            specs[name] = OutputSpec(name, "template", pin=_check_template(where, spec))
+            continue
+        if _is_spindle(spec):
+            s_max = float(spec.get("s_max", 255.0)) if isinstance(spec, dict) else 255.0
+            if not (np.isfinite(s_max) and s_max > 0):
+                raise ValueError(f"{where}: s_max must be a positive number (the M3 S value of full power), "
+                                 f"got {s_max!r}")
+            specs[name] = OutputSpec(name, "spindle", s_max=s_max)
+            continue
+        pin = spec.get("pin") if isinstance(spec, dict) else spec
+        if d.pin_output == "m42_255":
+            try:
+                pin_n = int(str(pin).strip())
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}: expected a Marlin pin number (M42 P<pin>), e.g. {name} = 4, or "
+                                 f"'M3' for laser power by M3/M5; got {spec!r}") from None
+            if pin_n < 0:
+                raise ValueError(f"{where}: pin number must not be negative, got {pin_n}")
+            specs[name] = OutputSpec(name, "pin", pin=pin_n)
+        elif d.pin_output == "m42_1":
+            if isinstance(spec, dict) and "port" in spec:
+                try:
+                    port = int(spec["port"])
+                except (TypeError, ValueError):
+                    raise ValueError(f"{where}: 'port' must be a GPIO port number, got {spec['port']!r}") from None
+                pin_name = spec.get("pin")
+                if pin_name is not None and not (isinstance(pin_name, str) and pin_name.strip()
+                                                 and '"' not in pin_name and pin_name.isascii()):
+                    raise ValueError(f"{where}: 'pin' must be a pin name such as \"out3\", got {pin_name!r}")
+                specs[name] = OutputSpec(name, "pin", pin=None if pin_name is None else str(pin_name), port=port,
+                                         create=pin_name is not None)
+            elif isinstance(pin, str) and pin.strip() and '"' not in pin and pin.isascii():
+                while next_port in used_ports:
+                    next_port += 1
+                specs[name] = OutputSpec(name, "pin", pin=pin.strip(), port=next_port, create=True)
+                used_ports.add(next_port)
+            else:
+                raise ValueError(f"{where}: expected a pin name, e.g. {name} = \"out3\" (created with M950 at "
+                                 f"connect), or {{port = 5, pin = \"out3\"}}, or {{port = 5}} for a port that "
+                                 f"config.g creates; got {spec!r}")
+        else:
+            if not (isinstance(pin, str) and re.fullmatch(r"[A-Za-z0-9_]+", pin.strip() or "")):
+                raise ValueError(f"{where}: expected the name of an [output_pin NAME] section of printer.cfg, "
+                                 f"e.g. {name} = \"laser\"; got {spec!r}")
+            specs[name] = OutputSpec(name, "pin", pin=pin.strip())
+    return specs
+
+
+def output_command(dialect, spec: OutputSpec, value: float) -> str:
+    """The G-code line that sets output ``spec`` to ``value`` (0..1)."""
+    d = get_dialect(dialect)
+    v = float(value)
+    if spec.kind == "spindle":
+        return "M5" if v == 0.0 else f"M3 S{format_number(v * spec.s_max)}"
+    if spec.kind == "template":
+        return spec.pin.format(value=format_number(v), pwm=int(round(v * 255)), percent=format_number(v * 100))
+    if d.pin_output == "m42_255":
+        return f"M42 P{spec.pin} S{int(round(v * 255))}"
+    if d.pin_output == "m42_1":
+        return f"M42 P{spec.port} S{format_number(v)}"
+    return f"SET_PIN PIN={spec.pin} VALUE={format_number(v)}"
+
+
+# ---------------------------------------------------------------------------- reply classes
+
+_RESEND_RE = re.compile(r"^(?:resend|rs)\b\s*:?\s*N?:?\s*(\d+)", re.IGNORECASE)
+_RESEND_ERROR_RE = re.compile(r"checksum|line number|last line", re.IGNORECASE)
+_HALT_RE = re.compile(r"halted|kill\(\)|killed|shutdown|emergency stop|system stopped|not ready", re.IGNORECASE)
+_BUSY_RE = re.compile(r"^(?:echo:\s*)?busy\s*:", re.IGNORECASE)
+_TEMP_RE = re.compile(r"^(?:T\d?|B|C|P|A):\s*-?\d", re.IGNORECASE)
+_KLIPPER_STATE_RE = re.compile(r"^//\s*Klipper state:\s*(.*)$", re.IGNORECASE)
+_UNKNOWN_RE = re.compile(r"unknown command", re.IGNORECASE)
+
+
+def _is_ok(s: str) -> bool:
+    low = s.lower()
+    return low == "ok" or low.startswith("ok ") or low.startswith("ok:") or low.startswith("ok\t")
+
+
+def _fmt_point(p) -> str:
+    return "(" + ", ".join(f"{v:.3f}" for v in np.asarray(p, dtype=float)) + ")"
+
+
+# ---------------------------------------------------------------------------- common Machine logic
+
+class _GcodeMachine:
+    """What GcodeController and MoonrakerController share: the Machine methods in G-code.
+
+    Subclasses implement ``_run(command, timeout) -> list[str]`` (the reply's
+    information lines), ``emergency_stop()`` and ``_on_interrupt()``.
+    """
+
+    def _setup(self, dialect, envelope, timeout, move_timeout, outputs, feed, decimals, settle):
+        self.dialect = get_dialect(dialect)
+        if not isinstance(envelope, Envelope):
+            raise TypeError("envelope must be a pkmcal.drivers.safety.Envelope(radius, z_min, z_max) with the "
+                            f"machine's safe limits, got {type(envelope).__name__}")
+        self.envelope = envelope
+        self.timeout = _positive(timeout, "timeout")
+        self.move_timeout = _positive(move_timeout, "move_timeout")
+        self.feed = _positive(feed, "feed")
+        self.decimals = int(decimals)
+        if not 0 <= self.decimals <= 6:
+            raise ValueError(f"decimals must be between 0 and 6, got {decimals!r}")
+        self.settle = float(settle)
+        if not (np.isfinite(self.settle) and self.settle >= 0):
+            raise ValueError(f"settle must be a non-negative time [s], got {settle!r}")
+        self.outputs = parse_outputs(self.dialect, outputs)
+        self.output_values: dict[str, float] = {}
+        self._position: np.ndarray | None = None
+        self._motion_pending = False
+        self._fault: str | None = None
+        self._closed = False
+
+    # -- the Machine Protocol --------------------------------------------------
+    def home(self) -> None:
+        """Run the homing cycle (``G28``), wait for the end of motion, read the position."""
+        self._call("G28", motion=True)
+        self.wait_until_stopped()
+        self._position = self.query_position()
+
+    def move_to(self, commanded, *, speed: float | None = None) -> None:
+        """Send ``G1 X.. Y.. Z.. F..`` to ``commanded`` (3,) [mm] at ``speed`` [mm/s].
+
+        Raises
+        ------
+        EnvelopeError
+            The command (as rounded for sending) lies outside the envelope;
+            nothing is written.
+        """
+        try:
+            p = np.asarray(commanded, dtype=float).reshape(3)
+        except (TypeError, ValueError):
+            raise ValueError(f"move target must be a position (x, y, z) [mm], got {commanded!r}") from None
+        cmd = np.round(p, self.decimals) + 0.0
+        self.envelope.check(cmd, what="move to")
+        f = self.feed if speed is None else _positive(speed, "speed")
+        line = (f"G1 X{_coord(cmd[0], self.decimals)} Y{_coord(cmd[1], self.decimals)} "
+                f"Z{_coord(cmd[2], self.decimals)} F{format_number(f * 60.0, 1)}")
+        self._call(line, motion=True)
+        self._position = cmd
+
+    def wait_until_stopped(self) -> None:
+        """``M400``: return once every queued move has finished (then dwell ``settle`` s)."""
+        self._call("M400", motion=True)
+        if self.settle > 0:
+            self._call(f"G4 P{int(round(self.settle * 1000))}", motion=True)
+        self._motion_pending = False
+
+    def set_output(self, name: str, value: float) -> None:
+        """Switch output ``name`` to ``value`` (0 off .. 1 full on)."""
+        name = str(name)
+        if name not in self.outputs:
+            raise ValueError(f"output '{name}' is not configured for this {self.dialect.label} controller "
+                             f"(configured: {sorted(self.outputs) or 'none'}); add it to the controller's "
+                             "outputs in the rig file, e.g. laser = 4 (Marlin pin), \"out3\" (RRF) or "
+                             "\"laser\" (Klipper output_pin)")
+        v = float(value)
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"output '{name}': value must be between 0 and 1, got {value!r}")
+        self._call(output_command(self.dialect, self.outputs[name], v))
+        self.output_values[name] = v
+
+    @property
+    def position(self) -> np.ndarray:
+        """The last commanded position (3,) [mm] (after homing: the firmware's)."""
+        if self._position is None:
+            return np.full(3, np.nan)
+        return self._position.copy()
+
+    # -- helpers ----------------------------------------------------------------
+    def _check_fault(self) -> None:
+        if self._closed:
+            raise DeviceError(f"{self._who}: the connection is closed; open the controller again")
+        if self._fault is not None:
+            raise DeviceError(f"{self._who}: command refused: {self._fault}")
+
+    def _call(self, command: str, *, motion: bool = False) -> list[str]:
+        self._check_fault()
+        if motion:
+            self._motion_pending = True
+        try:
+            return self._run(command, self.move_timeout if motion else self.timeout)
+        except KeyboardInterrupt:
+            if motion or self._motion_pending:
+                self.emergency_stop(reason=f"interrupted by the user while waiting for '{command}'")
+            else:
+                self._on_interrupt(command)
+            raise
+
+    def _connect_outputs(self) -> None:
+        for spec in self.outputs.values():
+            if spec.create:
+                self._call(f'M950 P{spec.port} C"{spec.pin}"')
+        for name in self.outputs:
+            self.set_output(name, 0.0)
+
+    def _outputs_off_quietly(self) -> None:
+        if self._fault is not None:
+            return
+        for name, v in list(self.output_values.items()):
+            if v != 0.0:
+                try:
+                    self.set_output(name, 0.0)
+                except (DeviceError, ValueError):
+                    return
+
+    def describe(self) -> dict:
+        """Rig metadata: backend, dialect, where, firmware."""
+        return {"backend": type(self).__name__, "dialect": self.dialect.name, "port": self._where,
+                "firmware": getattr(self, "firmware", None), "envelope": self.envelope.to_dict()}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _positive(value, what: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a positive number, got {value!r}") from None
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{what} must be a positive number, got {value!r}")
+    return v
+
+
+# ---------------------------------------------------------------------------- the serial controller
+
+class GcodeController(_GcodeMachine):
+    """A Marlin, RepRapFirmware or Klipper motion controller over a byte stream.
+
+    Parameters
+    ----------
+    transport : pyserial-like
+        Has ``write(bytes)``, ``read(n)``, a settable ``timeout`` and ``close()``
+        (``serial.Serial``, ``serial.serial_for_url("socket://...")``). Its
+        ``timeout`` is set to a short poll interval.
+    dialect : {"marlin", "reprap", "klipper"}
+    envelope : Envelope
+        The machine's safe limits; every move is checked before it is sent.
+    timeout : float
+        Longest wait for the reply to an ordinary command [s].
+    move_timeout : float
+        Longest wait for ``G1``, ``G28``, ``M400`` and ``G4`` [s], and for a
+        command answered by ``busy:`` keep-alives.
+    outputs : dict, optional
+        ``{"laser": spec, "leds": spec}``, see :func:`parse_outputs`.
+    line_numbers : bool, optional
+        ``N<n> ... *<xor>`` framing; default on for Marlin and RRF, off for Klipper.
+    max_resends : int
+        Resend requests accepted per command before giving up.
+    feed : float
+        Speed of moves without an explicit speed [mm/s].
+    decimals : int
+        Decimals of the coordinates sent [mm] (3: 1 µm).
+    settle : float
+        Dwell after ``M400`` in :meth:`wait_until_stopped` (``G4``) [s].
+    boot_wait : float
+        Seconds to wait (discarding the boot messages) before the handshake;
+        Marlin boards on USB reset when the port opens (2 s is usual).
+    connect : bool
+        Run the connect sequence now.
+
+    The connect sequence is: ``M110 N0`` (with line numbers), ``M115``
+    (firmware name, kept in :attr:`firmware`), ``G21``, ``G90``, the RRF
+    ``M950`` port creations, every output off, ``M114``.
+    """
+
+    def __init__(self, transport, *, dialect="marlin", envelope: Envelope, timeout: float = 10.0,
+                 move_timeout: float = 120.0, outputs: dict | None = None, line_numbers: bool | None = None,
+                 max_resends: int = 3, feed: float = 50.0, decimals: int = 3, settle: float = 0.0,
+                 boot_wait: float = 0.0, connect: bool = True):
+        self.transport = transport
+        self._setup(dialect, envelope, timeout, move_timeout, outputs, feed, decimals, settle)
+        self.line_numbers = self.dialect.line_numbers if line_numbers is None else bool(line_numbers)
+        self.max_resends = int(max_resends)
+        if self.max_resends < 0:
+            raise ValueError(f"max_resends must be >= 0, got {max_resends!r}")
+        self.boot_wait = float(boot_wait)
+        self._where = str(getattr(transport, "port", None) or getattr(transport, "name", None) or transport)
+        self._who = f"{self.dialect.label} controller on {self._where}"
+        self._lock = threading.RLock()
+        self._buf = bytearray()
+        self._n = 0
+        self._history: dict[int, bytes] = {}
+        self._connected = False
+        self.firmware: str | None = None
+        self.garbled_lines = 0
+        self.log: deque = deque(maxlen=400)   # (">" sent | "<" received, line) for diagnostics
+        try:
+            transport.timeout = _POLL
+        except (AttributeError, ValueError):
+            pass
+        if connect:
+            self.connect()
+
+    @classmethod
+    def open(cls, url_or_port: str, baudrate: int = 115200, *, boot_wait: float | None = None, **kwargs):
+        """Open a serial port or a pyserial URL and connect.
+
+        Parameters
+        ----------
+        url_or_port : str
+            ``/dev/ttyACM0``, ``COM3``, ``/tmp/printer`` (Klipper), ``socket://host:port``.
+        baudrate : int
+        boot_wait : float, optional
+            Default 2 s for Marlin on a serial device (the board resets when the
+            port opens), else 0.
+        **kwargs
+            As the constructor (``dialect=``, ``envelope=``, ...).
+        """
+        import serial
+
+        try:
+            transport = serial.serial_for_url(url_or_port, baudrate=int(baudrate), timeout=_POLL)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DeviceError(
+                f"cannot open the controller port {url_or_port!r}: {exc}. Check the device name (Linux "
+                "/dev/ttyACM0 or /dev/ttyUSB0, Windows COMn, Klipper /tmp/printer), that no other program "
+                "(OctoPrint, a terminal) holds it, and that you may use it (Linux: the dialout group).") from None
+        if boot_wait is None:
+            marlin = get_dialect(kwargs.get("dialect", "marlin")).name == "marlin"
+            boot_wait = 2.0 if marlin and "://" not in str(url_or_port) else 0.0
+        try:
+            return cls(transport, boot_wait=boot_wait, **kwargs)
+        except BaseException:
+            transport.close()
+            raise
+
+    # -- connection ---------------------------------------------------------------
+    def connect(self) -> None:
+        """The connect sequence (see the class docstring)."""
+        with self._lock:
+            if self.boot_wait > 0:
+                end = time.monotonic() + self.boot_wait
+                while self._readline(end) is not None:
+                    pass
+            if self.line_numbers:
+                self._n = 0
+                self._call("M110 N0")   # framed as N0, so the next line is N1
+            info = self._call("M115")
+            self.firmware = next((s for s in info if "FIRMWARE" in s.upper()), " ".join(info) or None)
+            self._call("G21")
+            self._call("G90")
+            self._connect_outputs()
+            self._position = self.query_position()
+            self._connected = True
+
+    def close(self) -> None:
+        """Switch the outputs off (when the firmware still answers) and close the transport."""
+        if self._closed:
+            return
+        try:
+            self._outputs_off_quietly()
+        finally:
+            self._closed = True
+            try:
+                self.transport.close()
+            except Exception:   # the port may already be gone
+                pass
+
+    # -- queries ------------------------------------------------------------------
+    def query_position(self) -> np.ndarray:
+        """The firmware's position (3,) [mm] from ``M114``.
+
+        Marlin and RRF report the position the queued moves end at: call
+        :meth:`wait_until_stopped` first for the position of a stopped machine.
+        """
+        info = self._call("M114")
+        p = parse_position(info)
+        if p is None:
+            raise DeviceError(f"{self._who}: could not read a position (X:.. Y:.. Z:..) in the reply to M114: "
+                              f"{info!r}; check the dialect setting")
+        return p
+
+    def send(self, command: str, *, timeout: float | None = None) -> list[str]:
+        """Send one raw G-code line and wait for its ``ok``; returns the reply lines.
+
+        For commands the driver has no method for (e.g. ``M503``); moves sent
+        this way are NOT checked against the envelope.
+        """
+        command = str(command).strip()
+        if not command or "\n" in command:
+            raise ValueError(f"send() takes one G-code line, got {command!r}")
+        self._check_fault()
+        try:
+            return self._run(command, self.timeout if timeout is None else _positive(timeout, "timeout"))
+        except KeyboardInterrupt:
+            self.emergency_stop(reason=f"interrupted by the user while waiting for '{command}'")
+            raise
+
+    # -- emergency stop -----------------------------------------------------------
+    def emergency_stop(self, reason: str = "emergency_stop() called") -> None:
+        """Send ``M112`` at once, without line number or checksum, and refuse further commands.
+
+        A bare ``M112`` is acted on as soon as it arrives by Marlin's emergency
+        parser (enable EMERGENCY_PARSER in Configuration_adv.h), by RepRapFirmware
+        and by Klipper (which scans its input for M112). The firmware then has
+        to be reset (Klipper: FIRMWARE_RESTART; Marlin/RRF: reset or power cycle).
+        """
+        self._fault = f"emergency stop sent ({reason}); reset the firmware and reconnect"
+        self._motion_pending = False
+        try:
+            self.transport.write(b"M112\n")
+            flush = getattr(self.transport, "flush", None)
+            if callable(flush):
+                flush()
+            self.log.append((">", "M112"))
+        except Exception as exc:   # the port is gone: the user must use the hardware stop
+            raise DeviceError(f"{self._who}: could not send the emergency stop M112 ({exc}); USE THE MACHINE'S "
+                              "HARDWARE STOP OR CUT ITS POWER") from None
+
+    def _on_interrupt(self, command: str) -> None:
+        self._fault = (f"the wait for '{command}' was interrupted, so the replies are out of step; close the "
+                       "controller and open it again")
+
+    # -- the wire -------------------------------------------------------------------
+    def _frame(self, command: str) -> bytes:
+        if not self.line_numbers:
+            return (command + "\n").encode("ascii")
+        n = self._n
+        self._n += 1
+        data = (numbered_line(n, command) + "\n").encode("ascii")
+        self._history[n] = data
+        self._history.pop(n - _HISTORY, None)
+        return data
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self.transport.write(data)
+        except Exception as exc:
+            self._fault = f"the connection was lost ({exc})"
+            raise DeviceError(f"{self._who}: lost the connection while sending ({exc}); check the cable and the "
+                              "controller's power, then reconnect and resume the session") from None
+        self.log.append((">", data.decode("ascii").rstrip("\n")))
+
+    def _read_some(self) -> bytes:
+        t = self.transport
+        try:
+            try:
+                n = int(getattr(t, "in_waiting", 0) or 0)
+            except (OSError, ValueError, TypeError):
+                n = 0
+            return t.read(max(1, n)) or b""
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:
+            self._fault = f"the connection was lost ({exc})"
+            raise DeviceError(f"{self._who}: lost the connection ({exc}); check the cable and the "
+                              "controller's power, then reconnect and resume the session") from None
+
+    def _readline(self, deadline: float) -> bytes | None:
+        while True:
+            i = self._buf.find(b"\n")
+            if i >= 0:
+                line = bytes(self._buf[:i])
+                del self._buf[:i + 1]
+                return line
+            if time.monotonic() >= deadline:
+                return None
+            data = self._read_some()
+            if data:
+                self._buf += data
+
+    @staticmethod
+    def _decode(raw: bytes) -> str | None:
+        try:
+            s = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            return None
+        s = s.rstrip("\r")
+        if any((ord(c) < 32 and c != "\t") or ord(c) == 127 for c in s):
+            return None
+        return s
+
+    def _run(self, command: str, timeout: float) -> list[str]:
+        with self._lock:
+            data = self._frame(command)
+            n = self._n - 1
+            self._write(data)
+            return self._wait_ok(command, n, timeout)
+
+    def _fail(self, message: str, fault: str | None = None) -> DeviceError:
+        if fault is not None:
+            self._fault = fault
+        return DeviceError(f"{self._who}: {message}")
+
+    def _firmware_error(self, command: str, line: str, *, halted: bool, in_step: bool) -> FirmwareError:
+        if halted:
+            self._fault = f"the firmware halted ({line}); reset it and reconnect"
+            self._motion_pending = False
+            what = ("the firmware halted. Find the cause, reset the firmware (Klipper: FIRMWARE_RESTART; "
+                    "Marlin/RRF: reset button or power cycle), then reconnect, home and resume the session")
+        elif in_step:
+            what = "fix the cause and resume the session"
+        else:
+            self._fault = f"the firmware reported '{line}' and did not acknowledge; reconnect"
+            what = "the controller did not acknowledge after the error; reconnect and resume the session"
+        return FirmwareError(f"{self._who}: the firmware answered '{command}' with: {line} -- {what}", line,
+                             command=command, halted=halted)
+
+    def _wait_ok(self, command: str, n: int, timeout: float) -> list[str]:
+        start = time.monotonic()
+        deadline = start + timeout
+        cap = start + max(timeout, self.move_timeout)
+        info: list[str] = []
+        pending_error: str | None = None
+        resend_error: str | None = None
+        resends = 0
+        swallow = 0
+        garbled: bytes | None = None
+        while True:
+            raw = self._readline(deadline)
+            now = time.monotonic()
+            if raw is None:
+                if pending_error is not None:
+                    raise self._firmware_error(command, pending_error, halted=False, in_step=False)
+                note = (f"; the last line received was garbled ({garbled[:60]!r}): check the baud rate, the "
+                        "cable and interference" if garbled is not None else "")
+                raise self._fail(
+                    f"no reply to '{command}' within {now - start:.3g} s (timeout {timeout:g} s){note}. The "
+                    "controller stopped answering: check its power, the cable and the baud rate, then reconnect "
+                    "and resume the session",
+                    fault=f"'{command}' was never acknowledged (timeout), the replies are out of step; reconnect")
+            s = self._decode(raw)
+            if s is None:
+                garbled = raw
+                self.garbled_lines += 1
+                self.log.append(("<", repr(raw)))
+                continue
+            s = s.strip()
+            if not s:
+                continue
+            self.log.append(("<", s))
+            if _is_ok(s):
+                if swallow:
+                    swallow -= 1
+                    continue
+                rest = s[2:].strip(" :\t")
+                if rest:
+                    info.append(rest)
+                if pending_error is not None or resend_error is not None:
+                    raise self._firmware_error(command, pending_error or resend_error, halted=False, in_step=True)
+                return info
+            m = _RESEND_RE.match(s)
+            if m:
+                k = int(m.group(1))
+                resends += 1
+                resend_error = None
+                if not self.line_numbers:
+                    raise self._fail(f"the firmware asked to resend line {k} but line numbers are off; turn "
+                                     "line_numbers on for this firmware", fault=f"unexpected resend request '{s}'")
+                if resends > self.max_resends:
+                    raise self._fail(
+                        f"the firmware asked to resend '{command}' (line {n}) {resends} times (max_resends "
+                        f"{self.max_resends}): the line arrives corrupted. Check the cable, the baud rate and "
+                        "electrical interference (motor cables beside the USB cable), then reconnect and resume",
+                        fault="too many resend requests; reconnect")
+                if k not in self._history or k > n:
+                    raise self._fail(f"the firmware asked to resend line {k}, which was not sent recently (last "
+                                     f"line {n}); reconnect", fault=f"resend of unknown line {k}")
+                if self.dialect.ok_after_resend:
+                    swallow += 1
+                swallow += n - k          # lines k..n-1, acknowledged before, are acknowledged again
+                for j in range(k, n + 1):
+                    self._write(self._history[j])
+                deadline = max(deadline, now + timeout)
+                continue
+            low = s.lower()
+            if low.startswith("error") or s.startswith("!!"):
+                if self.line_numbers and low.startswith("error") and _RESEND_ERROR_RE.search(s):
+                    resend_error = s          # a resend request follows
+                    continue
+                if _HALT_RE.search(s):
+                    raise self._firmware_error(command, s, halted=True, in_step=False)
+                if pending_error is None:
+                    pending_error = s
+                deadline = min(deadline, now + self.timeout)   # its ok follows at once
+                continue
+            k_state = _KLIPPER_STATE_RE.match(s)
+            if k_state:
+                if k_state.group(1).strip().lower() != "ready":
+                    raise self._firmware_error(command, s, halted=True, in_step=False)
+                continue
+            if _BUSY_RE.match(s):
+                deadline = min(cap, max(deadline, now + self.timeout))
+                continue
+            if _UNKNOWN_RE.search(s):
+                if pending_error is None:
+                    pending_error = s
+                continue
+            if low.startswith("echo:") or _TEMP_RE.match(s) or low.startswith("wait"):
+                continue
+            if low == "start" and self._connected:
+                self._fault = "the controller restarted; reconnect and home it"
+                raise self._fail("the controller restarted (it printed 'start'): its position is lost. Check "
+                                 "its power supply, then reconnect, home and resume the session")
+            info.append(s)
