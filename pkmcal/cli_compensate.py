@@ -1,0 +1,76 @@
+"""``pkmcal compensate``: rewrite a G-code job through a saved compensation."""
+
+from __future__ import annotations
+
+import sys
+
+__all__ = ["add_parser"]
+
+
+def _load_map(path, xy_only: bool):
+    """The compensation and its header label (file name, sha256, and the directions used)."""
+    import hashlib
+    from pathlib import Path
+
+    from .compensation import Compensation
+
+    path = Path(path)
+    label = f"{path.name} (sha256 {hashlib.sha256(path.read_bytes()).hexdigest()})"
+    comp = Compensation.load(path)
+    if xy_only:
+        if comp.fitters["x"] is None and comp.fitters["y"] is None:
+            raise ValueError(f"{path}: --xy-only, but the compensation has no x or y map; nothing to rewrite")
+        comp = Compensation(x=comp.fitters["x"], y=comp.fitters["y"], z=None, region=comp.region, meta=comp.meta)
+        label += ", x and y only (z left to the firmware mesh)"
+    return comp, label
+
+
+def _compensate(args) -> int:
+    from .gcode import compensate_file
+
+    try:
+        comp, label = _load_map(args.map, args.xy_only)
+        report = compensate_file(args.input, args.output, comp, map_label=label, tolerance=args.tolerance,
+                                 extrapolate=args.extrapolate, arcs=args.arcs, home_position=args.home,
+                                 bare_g92=args.bare_g92)
+    except (FileNotFoundError, ValueError):
+        raise
+    except OSError as exc:  # permissions, a directory given as a file, a full disk
+        raise ValueError(f"{exc.filename or args.input}: {exc.strerror or exc}; nothing was written") from None
+    print(report.summary())
+    if report.uncompensated:
+        print(f"warning: {report.uncompensated} move(s) were written unchanged (not compensated) because the "
+              f"position was not known yet, the first at line {report.first_uncompensated_line} of "
+              f"{args.input}; they are marked '; pkmcal: not compensated'. Start the job with a move that gives "
+              "X, Y and Z, or pass --home X Y Z (where G28 leaves the tool).", file=sys.stderr)
+    return 0
+
+
+def add_parser(sub) -> None:
+    """Add the ``compensate`` subcommand to an argparse subparsers object."""
+    p = sub.add_parser(
+        "compensate", help="rewrite a G-code job so the tool follows the physical path it asks for",
+        description="Rewrite every move of a G-code file through a saved compensation (JSON from "
+                    "Compensation.save): each move is split into segments whose chords stay within the "
+                    "tolerance of the ideal compensated path. Non-move lines are copied unchanged; the "
+                    "input is never modified and the output is written atomically.")
+    p.add_argument("input", help="G-code job to compensate (text, mm units)")
+    p.add_argument("-o", "--output", required=True, metavar="FILE",
+                   help="compensated G-code to write, e.g. job.compensated.gcode (not the input)")
+    p.add_argument("--map", required=True, metavar="JSON", help="compensation file (e.g. compensation_cubic.json)")
+    p.add_argument("--tolerance", type=float, default=0.005, metavar="MM",
+                   help="largest chord deviation from the ideal compensated path [mm] (default: 0.005)")
+    p.add_argument("--extrapolate", action="store_true",
+                   help="allow moves outside the calibrated region (the maps are extrapolated there)")
+    p.add_argument("--arcs", choices=["segment", "refuse"], default="segment",
+                   help="G2/G3 arcs: turn into compensated G1 segments (default) or refuse the file")
+    p.add_argument("--home", nargs=3, type=float, metavar=("X", "Y", "Z"),
+                   help="machine position after G28 [mm] (e.g. 0 0 300 on a delta); default: unknown, so "
+                        "moves are compensated from the first one that gives X, Y and Z")
+    p.add_argument("--bare-g92", choices=["refuse", "zero", "ignore"], default="refuse",
+                   help="meaning of a G92 without axes: refuse (default; firmwares disagree), zero all axes, "
+                        "or ignore it (Marlin 2.x)")
+    p.add_argument("--xy-only", action="store_true",
+                   help="apply only the x and y maps; use it when the z map is loaded into the firmware as a "
+                        "height map (pkmcal firmware export), which then adds z at the rewritten x-y (eq. 11)")
+    p.set_defaults(func=_compensate)
