@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 
 from ._atomic import atomic_write
 from .drivers.base import CompensatedMachine, IndicatorError, Rig
+from .drivers.safety import SafeCompensatedMachine
 from .session import Session
 from .workspace import CircularGrid, cycle_plan
 
@@ -63,6 +64,20 @@ class ZScanSettings:
     def to_dict(self) -> dict:
         return dict(vars(self))
 
+
+
+def _compensated(rig: Rig, compensation):
+    """The rig's machine driven through a compensation.
+
+    A rig opened from a rig file carries ``max_correction`` and ``envelope``: then every
+    compensated command is checked before it is sent (a corrupt compensation file is
+    refused, nothing leaves the envelope). Simulated rigs have neither.
+    """
+    limit = getattr(rig, "max_correction", None)
+    if limit is None:
+        return CompensatedMachine(rig.machine, compensation)
+    return SafeCompensatedMachine(rig.machine, compensation, max_correction=limit,
+                                  envelope=getattr(rig, "envelope", None))
 
 def datum_index(grid: CircularGrid) -> int:
     """Index of the grid point nearest the grid centre (the datum)."""
@@ -120,7 +135,7 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
     session, todo = _open_scan(rig, session_path, grid, plan, Z_COLUMNS, kind, resume, info,
                                procedure="z-scan", cycles=int(cycles), directions=directions,
                                settings=s.to_dict(), compensation=_comp_name(compensation))
-    machine = CompensatedMachine(rig.machine, compensation) if compensation is not None else rig.machine
+    machine = _compensated(rig, compensation) if compensation is not None else rig.machine
     points = grid.points
     up = np.array([0.0, 0.0, s.retreat])
     t_start = rig.clock.now()
@@ -276,7 +291,7 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
                                procedure="xy-scan", cycles=int(cycles), directions=directions,
                                settings=s.to_dict(), compensation=_comp_name(active),
                                camera={"width": int(rig.camera.width), "height": int(rig.camera.height)})
-    machine = CompensatedMachine(rig.machine, active) if active is not None else rig.machine
+    machine = _compensated(rig, active) if active is not None else rig.machine
     points = grid.points
     root = Path(session.path)
     t_start = rig.clock.now()

@@ -385,3 +385,28 @@ def test_resume_with_a_refitted_compensation_of_the_same_scheme_is_refused(tmp_p
         run_z_scan(rig, tmp_path / "v", grid, cycles=1, compensation=comp[1], resume=True, progress=False)
     run_z_scan(rig, tmp_path / "v", grid, cycles=1, compensation=comp[0], resume=True, progress=False)
     assert Session.load(tmp_path / "v").metadata["finished"]
+
+
+def test_a_rig_with_max_correction_refuses_a_corrupt_compensation_before_moving(tmp_path):
+    """A rig opened from a rig file carries max_correction: a compensation that would move a
+    command by 5 mm (a corrupt file) is refused at the first compensated move, nothing is sent."""
+    from pkmcal.compensation import Compensation, Region
+    from pkmcal.drivers import CorrectionError
+    from pkmcal.fitting import make_fitter
+
+    rig = open_rig("sim")
+    rig.max_correction = 1.0
+    grid = CircularGrid(40.0, 20.0)
+    corrupt = Compensation(z=make_fitter("poly", degree=0).fit(grid.points[:, :2], np.full(grid.size, 5.0)),
+                           region=Region((0.0, 0.0), 130.0))
+    moves_before = rig.world.move_count
+    sent = []
+    inner_move = rig.machine.move_to
+    rig.machine.move_to = lambda c, **kw: (sent.append(np.array(c)), inner_move(c, **kw))
+    with pytest.raises(CorrectionError, match="max_correction 1 mm"):
+        run_z_scan(rig, tmp_path / "s", grid, cycles=1, compensation=corrupt, progress=False)
+    # only the uncompensated datum touches were made; no command carrying the 5 mm was sent
+    assert rig.world.move_count > moves_before
+    assert max(c[2] for c in sent) < grid.z + 5.0 - 1e-6
+    records = Session.load(tmp_path / "s").records()
+    assert set(records["phase"]) == {"datum"}
