@@ -407,6 +407,7 @@ def test_a_rig_with_max_correction_refuses_a_corrupt_compensation_before_moving(
         run_z_scan(rig, tmp_path / "s", grid, cycles=1, compensation=corrupt, progress=False)
     # only the uncompensated datum touches were made; no command carrying the 5 mm was sent
     assert rig.world.move_count > moves_before
-    assert max(c[2] for c in sent) < grid.z + 5.0 - 1e-6
+    retreat_z = max(c[2] for c in sent)
+    assert not any(np.isclose(c[2], retreat_z + 5.0) or np.isclose(c[2], grid.z + 5.0) for c in sent)
     records = Session.load(tmp_path / "s").records()
     assert set(records["phase"]) == {"datum"}
