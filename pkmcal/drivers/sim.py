@@ -40,7 +40,11 @@ class SimMachine:
     def set_output(self, name: str, value: float) -> None:
         if not 0.0 <= float(value) <= 1.0:
             raise ValueError(f"output '{name}': value must be between 0 and 1, got {value!r}")
-        self.world.outputs[str(name)] = float(value)
+        self.world.set_output(name, value)
+
+    def dwell(self, seconds: float) -> None:
+        """Stand still for ``seconds`` of simulated time (G4), e.g. while the laser burns a dot."""
+        self.world.wait(seconds)
 
     @property
     def position(self) -> np.ndarray:

@@ -41,6 +41,10 @@ class SimWorld:
         self.time = 0.0                       # simulated seconds
         self.outputs: dict[str, float] = {}
         self.move_count = 0                   # counts moves: devices that change per stop key on it
+        # Every switch-on of the laser output, with where the tool really was: the engraving
+        # simulation (pkmcal.sim.engrave) turns these into marks on the sheet. Ground truth.
+        self.burn_output = "laser"
+        self.burns: list[dict] = []
         s = self.spec
         self._backlash = np.asarray(s.backlash, dtype=float)
         self.home()
@@ -93,6 +97,33 @@ class SimWorld:
 
     def settle(self) -> None:
         self.time += self.spec.motion.settle_time
+
+    def wait(self, seconds: float) -> None:
+        """Let ``seconds`` pass with the machine standing still (a dwell)."""
+        if not (np.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"a dwell must last a finite, non-negative number of seconds, got {seconds!r}")
+        self.time += float(seconds)
+
+    def set_output(self, name: str, value: float) -> None:
+        """Switch an output; the laser output's switch-on and -off are recorded in :attr:`burns`.
+
+        A burn record holds ``start`` and ``duration`` [s], ``power`` (0-1), ``tcp``
+        and ``end_tcp`` (3,) [mm] (true TCP at switch-on and -off) and ``table_z``
+        [mm] (table height under the TCP); ``duration`` is None while the output is on.
+        """
+        name, value = str(name), float(value)
+        before = self.outputs.get(name, 0.0)
+        self.outputs[name] = value
+        if name != self.burn_output or value == before:
+            return
+        if before > 0 and self.burns and self.burns[-1]["duration"] is None:
+            last = self.burns[-1]
+            last["duration"] = self.time - last["start"]
+            last["end_tcp"] = self.true_tcp()
+        if value > 0:
+            tcp = self.true_tcp()
+            self.burns.append({"start": self.time, "duration": None, "power": value, "tcp": tcp,
+                               "end_tcp": None, "table_z": float(self.table_height(tcp[None, :2])[0])})
 
     @property
     def commanded(self) -> np.ndarray:
