@@ -14,11 +14,11 @@ def _demo(args) -> int:
     protocol = "paper" if args.paper else "quick" if args.quick else "default"
     result = run_demo(args.out, machine=args.machine, protocol=protocol, spacing=args.spacing,
                       cycles=args.cycles, seed=args.seed, xy=not args.no_xy, keep_images=args.keep_images,
-                      resume=args.resume, progress=not args.no_progress)
+                      resume=args.resume, progress=not args.no_progress, engrave=not args.no_engraving)
     print(f"results written to {result.out}/ (read summary.md first)")
     t = result.table2
     for _, r in t.iterrows():
-        print(f"  {r.direction}  {r.stage:6s}  {r.scheme:9s}  mean {r.mean_abs:.4f} mm  max {r.max_abs:.4f} mm"
+        print(f"  {r.setup:12s}  {r.direction}  {r.stage:6s}  {r.scheme:9s}  mean {r.mean_abs:.4f} mm  max {r.max_abs:.4f} mm"
               f"  ({r.points} points)")
     return 0
 
@@ -81,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--cycles", type=int, help="number of measurement cycles")
     d.add_argument("--seed", type=int, help="noise seed (default: the machine's)")
     d.add_argument("--no-xy", action="store_true", help="z calibration only (no camera-laser x-y step)")
+    d.add_argument("--no-engraving", action="store_true",
+                   help="skip the engraving verification (engraved and scanned sheets, Figures 8 and 9)")
     d.add_argument("--keep-images", action="store_true",
                    help="keep the verification runs' images (about 0.5 MB a point; the calibration scan's are kept)")
     d.add_argument("--resume", action="store_true", help="continue the sessions of an interrupted run in --out")

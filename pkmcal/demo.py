@@ -3,10 +3,12 @@
 ``pkmcal demo --out DIR`` calls :func:`run_demo`. The folder holds:
 
 - ``summary.md``: read this first (Table II beside the paper's, Table I's times, figures);
-- ``table2.csv``: Table II as a tidy table (direction, stage, scheme, mean_abs, max_abs, points,
-  ratio_to_oracle);
-- ``figure_6_z``, ``figure_7_z``, ``figure_6_xy``, ``figure_7_xy`` (PDF and PNG): Figures 6 and 7,
-  the digital-indicator (z) and camera-laser (x, y) panels;
+- ``table2.csv``: Table II as a tidy table (setup, direction, stage, scheme, mean_abs, max_abs,
+  points, ratio_to_oracle); ``table2.md`` (the paper's layout beside the paper's numbers),
+  ``table2.tex`` (LaTeX) and ``table2_paper_layout.csv``;
+- ``figure_6`` to ``figure_9`` (PDF and PNG): before calibration with the fitted functions,
+  after calibration, and the engraving verification before and after;
+- ``engraving_uncompensated.gcode``, ``engraving_compensated.gcode``: the engraving jobs;
 - ``compensation_<scheme>.json``: the fitted compensations (eq. 11), usable with ``Compensation.load``;
 - ``camera_intrinsics.json``: the camera calibration used for the x-y images;
 - ``sessions/``: the raw sessions (calibration scans and one verification run per scheme).
@@ -21,14 +23,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ._atomic import atomic_write
 from .calibration import (fit_map, load_xy_maps, load_z_map, region_of, table2_rows, verify_xy, verify_z,
                           xyz_compensation)
 from .compensation import Compensation
 from .drivers.sim import open_sim_rig
 from .errormap import table2_frame
-from .plots import figure_6, figure_7, publication_style, save_figure
+from .plots import figure_6, figure_7, figure_8, figure_9, publication_style, save_figure
 from .procedures import ZScanSettings, run_xy_scan, run_z_scan
 from .sim.oracle import OracleCompensation
+from .table2 import PAPER_TABLE2_FULL, comparison_layout, paper_layout, to_markdown, write_table2
 from .workspace import CircularGrid
 
 __all__ = ["PROTOCOLS", "DEFAULT_SCHEMES", "PAPER_TABLE2", "PAPER_TABLE1", "run_demo", "DemoResult"]
@@ -36,21 +40,20 @@ __all__ = ["PROTOCOLS", "DEFAULT_SCHEMES", "PAPER_TABLE2", "PAPER_TABLE1", "run_
 PROTOCOLS = {
     # coarse grids, one cycle: CI and a first look
     "quick": {"spacing": 20.0, "cycles": 1, "directions": "alternate", "verify_spacing": 10.0, "datum_touches": 5,
-              "xy_spacing": 20.0, "xy_cycles": 1, "xy_verify_spacing": 15.0},
+              "xy_spacing": 20.0, "xy_cycles": 1, "xy_verify_spacing": 15.0, "engrave_dpi": 300},
     # a few minutes: 10 mm grid, forward + reverse, verified on 5 mm
     "default": {"spacing": 10.0, "cycles": 2, "directions": "alternate", "verify_spacing": 5.0, "datum_touches": 10,
-                "xy_spacing": 10.0, "xy_cycles": 2, "xy_verify_spacing": 5.0},
+                "xy_spacing": 10.0, "xy_cycles": 2, "xy_verify_spacing": 5.0, "engrave_dpi": 600},
     # the paper's: 5 mm grid (2053 points), 3 forward + 3 reverse cycles, verified on 2.5 mm (8161 points)
     "paper": {"spacing": 5.0, "cycles": 6, "directions": "blocks", "verify_spacing": 2.5, "datum_touches": 10,
-              "xy_spacing": 5.0, "xy_cycles": 6, "xy_verify_spacing": 2.5},
+              "xy_spacing": 5.0, "xy_cycles": 6, "xy_verify_spacing": 2.5, "engrave_dpi": 1200},
 }
 DEFAULT_SCHEMES = ("cubic", "bicubic", "bilinear")
 
-# The paper's Table II [mm]: (direction, stage) -> (mean abs, max abs); digital indicator and
-# camera-laser columns (the engraving column comes with the engraving verification).
-PAPER_TABLE2 = {("z", "before"): (0.778, 2.008), ("z", "after"): (0.005, 0.059),
-                ("x", "before"): (0.665, 2.732), ("x", "after"): (0.087, 0.706),
-                ("y", "before"): (0.644, 2.737), ("y", "after"): (0.062, 0.353)}
+# The paper's Table II [mm]: (direction, stage) -> (mean abs, max abs) of the digital-indicator (z)
+# and camera-laser (x, y) columns; all three columns, engraving included, are in
+# pkmcal.table2.PAPER_TABLE2_FULL.
+PAPER_TABLE2 = {(d, stage): v for (setup, d, stage), v in PAPER_TABLE2_FULL.items() if setup != "engraving"}
 # The paper's Table I, for one cycle of 2053 points.
 PAPER_TABLE1 = {"z_measurement_min": 61.0, "xy_measurement_min": 58.0, "image_processing_min": 23.0,
                 "corner_detection_s_per_point": 0.531, "laser_localisation_s_per_point": 0.129}
@@ -86,7 +89,8 @@ def _camera_intrinsics(rig, out: Path, seed: int):
 
 def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: float | None = None,
              cycles: int | None = None, schemes=DEFAULT_SCHEMES, seed: int | None = None, xy: bool = True,
-             keep_images: bool = False, resume: bool = False, progress: bool = True) -> DemoResult:
+             keep_images: bool = False, resume: bool = False, progress: bool = True,
+             engrave: bool = True) -> DemoResult:
     """Calibrate a simulated machine (z, then x and y) and verify it; write the results folder.
 
     Parameters
@@ -105,6 +109,9 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
         Also run the camera-laser x-y calibration (needs a camera on the rig).
     keep_images : bool
         Keep the verification runs' images (the calibration scan's are always kept).
+    engrave : bool
+        Also verify by engraving (needs ``xy``): a sheet engraved without and one with the best
+        x-y compensation, scanned (simulated scanner at the protocol's resolution) and processed.
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
@@ -193,6 +200,27 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
         after_maps.update(x=xy_after[shown][0], y=xy_after[shown][1])
         timings["datum_rotation_deg"] = datum.rotation
         timings["datum_scale"] = datum.scale
+    engraved = {}
+    if xy and engrave:
+        # ---- verification by engraving (section 3.3): the same machine, a real job, a second instrument
+        from .engraving import verify_by_engraving
+
+        t = time.perf_counter()
+        xy_rank = table2_frame([r for r in rows if r["stage"] == "after" and r["scheme"] != "oracle"
+                                and r["direction"] in ("x", "y")])
+        best_xy = str(xy_rank.groupby("scheme")["mean_abs"].mean().idxmin())
+        for stage, comp, k in (("before", None, 7), ("after", comps[best_xy], 8)):
+            res = verify_by_engraving(rig, comp, dpi=p["engrave_dpi"], seed=spec.seed + k)
+            engraved[stage] = res
+            rows += res.table2_rows(stage, "none" if comp is None else best_xy)
+            name = out / f"engraving_{'uncompensated' if comp is None else 'compensated'}.gcode"
+            out.mkdir(parents=True, exist_ok=True)
+            atomic_write(name, res.gcode)
+            files.append(name)
+        timings["wall_engraving_s"] = time.perf_counter() - t
+        timings["engraving_scheme"] = best_xy
+        timings["engraving_points"] = int(len(engraved["after"].nominal))
+        timings["engraving_registration"] = {st: engraved[st].registration for st in engraved}
     for name, comp in comps.items():
         if isinstance(comp, Compensation):
             comp.save(out / f"compensation_{name}.json")
@@ -200,52 +228,62 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
 
     table = table2_frame(rows)
     order = {"z": 0, "x": 1, "y": 2}
-    table = table.sort_values(["direction", "stage"], key=lambda s: s.map(order) if s.name == "direction"
-                              else s.map({"before": 0, "after": 1}), kind="stable").reset_index(drop=True)
-    oracle = table[(table["stage"] == "after") & (table["scheme"] == "oracle")].set_index("direction")["mean_abs"]
-    table["ratio_to_oracle"] = [r.mean_abs / oracle[r.direction] if r.stage == "after" else np.nan
+    setups = {"indicator": 0, "camera_laser": 1, "engraving": 2}
+    table = table.sort_values(["setup", "direction", "stage"], key=lambda s: s.map(setups) if s.name == "setup"
+                              else s.map(order) if s.name == "direction" else s.map({"before": 0, "after": 1}),
+                              kind="stable").reset_index(drop=True)
+    oracle = table[(table["stage"] == "after") & (table["scheme"] == "oracle")].set_index(
+        ["setup", "direction"])["mean_abs"]
+    table["ratio_to_oracle"] = [r.mean_abs / oracle[(r.setup, r.direction)]
+                                if r.stage == "after" and (r.setup, r.direction) in oracle.index else np.nan
                                 for r in table.itertuples()]
-    out.mkdir(parents=True, exist_ok=True)
-    table.to_csv(out / "table2.csv", index=False, float_format="%.6f")
-    files.append(out / "table2.csv")
+    files += write_table2(table, out)
 
     t = time.perf_counter()
-    figures = _figures(out, grid, maps_before, fitted, after_maps)
+    figures = _figures(out, maps_before, fitted, after_maps, engraved)
     files += figures
     timings["wall_figures_s"] = time.perf_counter() - t
     timings["wall_total_s"] = time.perf_counter() - t0
-    (out / "summary.md").write_text(_summary(spec, protocol, p, grid, fine, table, timings, xy, figures),
-                                    encoding="utf-8")
+    atomic_write(out / "summary.md", _summary(spec, protocol, p, grid, fine, table, timings, xy, figures, engraved))
     files.append(out / "summary.md")
     rig.close()
     return DemoResult(out=out, table2=table, files=files, timings=timings)
 
 
-def _figures(out: Path, grid: CircularGrid, before: dict, fitted: dict, after: dict) -> list[Path]:
-    """Figures 6 and 7: ``figure_6_z``/``figure_7_z`` (digital indicator) and, when x-y was
-    measured, ``figure_6_xy``/``figure_7_xy`` (camera-laser), each as PDF and PNG."""
+def _usable(m) -> np.ndarray:
+    return np.where(m.usable, m.deviation, np.nan)
+
+
+def _figures(out: Path, before: dict, fitted: dict, after: dict, engraved: dict) -> list[Path]:
+    """Figures 6 to 9 as PDF and PNG: ``figure_6`` (before calibration, with the fitted functions)
+    and ``figure_7`` (after), one panel per direction measured; ``figure_8`` and ``figure_9`` (the
+    engraving verification before and after) when the sheets were engraved."""
     files = []
+    dirs = [d for d in ("x", "y", "z") if d in before]
+    notes = ["z: height above the table; zero at the grid centre, touched without compensation (datum)"]
+    if "x" in before:
+        notes.insert(0, DATUM_NOTE)
+    note = "\n".join(notes)
     with publication_style():
-        for group in (["z"], ["x", "y"]):
-            if not all(d in before for d in group):
+        # Colour maps read better than the paper's 3-D surfaces once x and y are drawn
+        # beside z; figure_6/figure_7(kind="surface") draw the paper's style.
+        pts = {d: before[d].points[:, :2] for d in dirs}
+        fit = {d: np.where(before[d].usable, fitted[d], np.nan) for d in dirs if fitted.get(d) is not None}
+        fig6 = figure_6(pts, {d: _usable(before[d]) for d in dirs}, fit, kind="map")
+        fig6.text(0.5, 0.0, note, ha="center", va="bottom", fontsize=6, color="0.35")
+        files += save_figure(fig6, out / "figure_6")
+        fig7 = figure_7({d: after[d].points[:, :2] for d in dirs}, {d: _usable(after[d]) for d in dirs}, kind="map")
+        fig7.text(0.5, 0.0, note, ha="center", va="bottom", fontsize=6, color="0.35")
+        files += save_figure(fig7, out / "figure_7")
+        enote = ("engraved points found on the scanned sheet, registered to the nominal grid\n"
+                 "by a rigid least-squares fit; deviation = nominal - found")
+        for stage, fn, stem in (("before", figure_8, "figure_8"), ("after", figure_9, "figure_9")):
+            if stage not in engraved:
                 continue
-            suffix = "".join(group)
-            pts = before[group[0]].points[:, :2]
-            dev = {d: np.where(before[d].usable, before[d].deviation, np.nan) for d in group}
-            fit = {d: np.where(before[d].usable, fitted[d], np.nan) for d in group if fitted.get(d) is not None}
-            # Colour maps read better than the paper's 3-D surfaces once x and y are drawn
-            # beside z; figure_6/figure_7(kind="surface") draw the paper's style.
-            note = (DATUM_NOTE if suffix == "xy" else
-                    "z: height above the table; zero at the grid centre, touched without compensation (datum)")
-            fig6 = figure_6(pts, dev, fit, kind="map")
-            fig6.text(0.5, 0.0, note, ha="center", va="bottom", fontsize=6, color="0.35")
-            files += save_figure(fig6, out / f"figure_6_{suffix}")
-            a = {d: after[d] for d in group}
-            apts = a[group[0]].points[:, :2]
-            adev = {d: np.where(a[d].usable, a[d].deviation, np.nan) for d in group}
-            fig7 = figure_7(apts, adev, kind="map")
-            fig7.text(0.5, 0.0, note, ha="center", va="bottom", fontsize=6, color="0.35")
-            files += save_figure(fig7, out / f"figure_7_{suffix}")
+            res = engraved[stage]
+            fig = fn(res.nominal, {"x": _usable(res.error_x), "y": _usable(res.error_y)})
+            fig.text(0.5, 0.0, enote, ha="center", va="bottom", fontsize=6, color="0.35")
+            files += save_figure(fig, out / stem)
     return files
 
 
@@ -262,26 +300,47 @@ def _md_table(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _best(table: pd.DataFrame, direction: str) -> pd.Series:
-    a = table[(table["stage"] == "after") & (table["scheme"] != "oracle") & (table["direction"] == direction)]
+def _best(table: pd.DataFrame, direction: str, setup: str | None = None) -> pd.Series:
+    setup = setup or ("indicator" if direction == "z" else "camera_laser")
+    a = table[(table["stage"] == "after") & (table["scheme"] != "oracle") & (table["direction"] == direction)
+              & (table["setup"] == setup)]
     return a.sort_values("mean_abs").iloc[0]
 
 
-def _summary(spec, protocol, p, grid, fine, table, timings, xy, figures) -> str:
+def _summary(spec, protocol, p, grid, fine, table, timings, xy, figures, engraved) -> str:
     dirs = [d for d in ("z", "x", "y") if d in set(table["direction"])]
     lines = []
     for d in dirs:
-        b = table[(table["direction"] == d) & (table["stage"] == "before")].iloc[0]
+        setup = "indicator" if d == "z" else "camera_laser"
+        b = table[(table["direction"] == d) & (table["stage"] == "before") & (table["setup"] == setup)].iloc[0]
         best = _best(table, d)
-        lines.append(f"- **{d}**: mean absolute deviation {b.mean_abs:.3f} mm before, {best.mean_abs:.4f} mm after "
-                     f"with `{best.scheme}` ({best.ratio_to_oracle:.2f} x the oracle); the paper: "
-                     f"{PAPER_TABLE2[(d, 'before')][0]:.3f} -> {PAPER_TABLE2[(d, 'after')][0]:.3f} mm.")
-    paper_cmp = ["| direction | stage | scheme | mean abs [mm] | max abs [mm] | paper mean | paper max |",
-                 "|---|---|---|---|---|---|---|"]
-    for r in table.itertuples():
-        pm, px = PAPER_TABLE2[(r.direction, r.stage)] if r.scheme in ("none", "cubic") else (np.nan, np.nan)
-        pcells = f"{pm:.3f} | {px:.3f}" if np.isfinite(pm) else " | "
-        paper_cmp.append(f"| {r.direction} | {r.stage} | {r.scheme} | {r.mean_abs:.4f} | {r.max_abs:.4f} | {pcells} |")
+        lines.append(f"- **{d}** ({setup.replace('_', '-')}): mean absolute deviation {b.mean_abs:.3f} mm before, "
+                     f"{best.mean_abs:.4f} mm after with `{best.scheme}` ({best.ratio_to_oracle:.2f} x the oracle); "
+                     f"the paper: {PAPER_TABLE2[(d, 'before')][0]:.3f} -> {PAPER_TABLE2[(d, 'after')][0]:.3f} mm.")
+    eng_note = ""
+    if engraved:
+        for d in ("x", "y"):
+            b = table[(table["setup"] == "engraving") & (table["direction"] == d) & (table["stage"] == "before")]
+            a = table[(table["setup"] == "engraving") & (table["direction"] == d) & (table["stage"] == "after")]
+            pb, pa = PAPER_TABLE2_FULL[("engraving", d, "before")], PAPER_TABLE2_FULL[("engraving", d, "after")]
+            lines.append(f"- **{d}** (engraving, {timings['engraving_points']} points): {b.mean_abs.iloc[0]:.3f} mm "
+                         f"before, {a.mean_abs.iloc[0]:.4f} mm after with `{timings['engraving_scheme']}`; the paper: "
+                         f"{pb[0]:.3f} -> {pa[0]:.3f} mm.")
+        regs = []
+        for stage, res in engraved.items():
+            r = res.registration
+            regs.append(f"| {stage} | {r.rotation_deg:.3f} | {r.sx:.5f} | {r.sy:.5f} | {r.rms:.4f} |")
+        eng_note = ("\n## Engraving verification\n\nTwo sheets engraved with a 4 mm grid of dots (uncompensated, "
+                    f"then compensated with `{timings['engraving_scheme']}`), scanned at {p['engrave_dpi']} dpi "
+                    "(simulated flatbed scanner, its own distortion removed with a scan of a reference grid), "
+                    "every dot found by image processing and matched to its nominal point. The sets are registered "
+                    "by a rigid least-squares fit (rotation and translation, as the paper); the scale of a similarity "
+                    "fit is reported, not applied: a scale error of the calibration (a misprinted board) shows "
+                    "there.\n\n| sheet | rotation [deg] | scale x | scale y | rms after rigid fit [mm] |\n"
+                    "|---|---|---|---|---|\n" + "\n".join(regs) + "\n\nG-code: `engraving_uncompensated.gcode`, "
+                    "`engraving_compensated.gcode`.\n")
+    comp = comparison_layout(table)
+    shown = ", ".join(f"{k.replace('_', '-')}: `{v}`" for k, v in comp.attrs["schemes"].items() if v)
     z_min = timings["sim_z_scan_s"] / p["cycles"] / 60.0
     scale_z = 2053 / grid.size
     times = [f"| z measurement, one cycle | {z_min:.1f} min ({grid.size} points; "
@@ -297,12 +356,16 @@ def _summary(spec, protocol, p, grid, fine, table, timings, xy, figures) -> str:
                   f"| image processing per grid point (corners + laser spot, all cores) | {per_pair * 1000:.1f} ms "
                   f"| {PAPER_TABLE1['corner_detection_s_per_point'] + PAPER_TABLE1['laser_localisation_s_per_point']:.3f}"
                   " s |"]
+    if engraved:
+        times.append(f"| engraving verification, two sheets (engrave, scan, find {timings['engraving_points']} "
+                     f"dots each) | {timings['wall_engraving_s']:.0f} s | not given |")
     figs = [f"![{f.stem}]({f.name})" for f in figures if f.suffix == ".png"]
     xy_note = ""
     if xy:
         xy_note = (f"\nThe board frame was aligned to the machine frame by a rigid least-squares fit over all points "
                    f"(rotation {timings['datum_rotation_deg']:.3f} deg; the similarity scale of the same fit, "
                    f"{timings['datum_scale']:.5f}, is reported and not applied: a misprinted board shows there).\n")
+    engr = (f"; engraving on a 4 mm grid, scanned at {p['engrave_dpi']} dpi" if engraved else "")
     return f"""# pkmcal demo: calibration of the simulated machine `{spec.name}`
 
 {spec.description}
@@ -310,21 +373,23 @@ def _summary(spec, protocol, p, grid, fine, table, timings, xy, figures) -> str:
 Protocol `{protocol}`: z on a {p['spacing']} mm grid ({grid.size} points, radius {grid.radius} mm),
 {p['cycles']} cycle(s) ({p['directions']}), verified on {p['verify_spacing']} mm ({fine.size} points);
 {"x-y on a " + str(p['xy_spacing']) + " mm grid, " + str(p['xy_cycles']) + " cycle(s), verified on "
- + str(p['xy_verify_spacing']) + " mm" if xy else "no x-y calibration (no camera)"}. One verification run per
+ + str(p['xy_verify_spacing']) + " mm" if xy else "no x-y calibration (no camera)"}{engr}. One verification run per
 scheme. The `oracle` inverts the simulator's true error exactly: its row is the noise floor.
 
 ## Result
 
 {chr(10).join(lines)}
-{xy_note}
-## Table II [mm], beside the paper's
+{xy_note}{eng_note}
+## Table II [mm], in the paper's layout, beside the paper's
 
-{chr(10).join(paper_cmp)}
+After-calibration cells show the best scheme of each setup ({shown}); the paper's are its cubic.
+Its camera-laser after-values include the black-square bias of its laser spot locator (section 4),
+and its engraving after-values a 3 % shrinkage of its printed board in y.
 
-The paper's "after" is its cubic; the camera-laser after-values of the paper include the black-square
-bias of its laser spot locator (section 4).
+{to_markdown(comp)}
+Also as `table2.md`, `table2.tex` (LaTeX, booktabs) and `table2_paper_layout.csv`.
 
-Tidy form (`table2.csv`):
+Every scheme (`table2.csv`, tidy):
 
 {_md_table(table)}
 
@@ -338,9 +403,10 @@ Wall time of this run: {timings['wall_total_s']:.0f} s.
 
 ## Figures
 
-Figure 6: deviations before calibration and the fitted cubic. Figure 7: after calibration with the cubic.
+Figure 6: deviations before calibration and the residual of the fitted cubic. Figure 7: after
+calibration with the cubic (the paper's scheme).{" Figures 8 and 9: the engraving verification before and after calibration." if engraved else ""}
 
 {chr(10).join(figs)}
 
-Files: `table2.csv`, the figures as PDF and PNG, `compensation_<scheme>.json`, raw sessions in `sessions/`.
+Files: `table2.*`, the figures as PDF and PNG, `compensation_<scheme>.json`, raw sessions in `sessions/`.
 """

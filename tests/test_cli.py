@@ -5,7 +5,7 @@ import pytest
 
 from pkmcal.cli import main
 
-TABLE2 = ["direction", "stage", "scheme", "mean_abs", "max_abs", "points"]
+TABLE2 = ["setup", "direction", "stage", "scheme", "mean_abs", "max_abs", "points"]
 
 
 @pytest.fixture(scope="module")
@@ -19,29 +19,36 @@ def quick_demo(tmp_path_factory):
 def test_demo_quick_writes_the_results_folder(quick_demo, capsys):
     code, out = quick_demo
     assert code == 0
-    for name in ("table2.csv", "summary.md", "figure_6_z.pdf", "figure_6_z.png", "figure_7_z.pdf",
-                 "figure_7_z.png", "figure_6_xy.pdf", "figure_6_xy.png", "figure_7_xy.pdf", "figure_7_xy.png",
-                 "compensation_cubic.json", "camera_intrinsics.json"):
+    for name in ("table2.csv", "table2.md", "table2.tex", "table2_paper_layout.csv", "summary.md",
+                 *(f"figure_{k}.{ext}" for k in (6, 7, 8, 9) for ext in ("pdf", "png")),
+                 "compensation_cubic.json", "camera_intrinsics.json", "engraving_uncompensated.gcode",
+                 "engraving_compensated.gcode"):
         assert (out / name).is_file(), name
         assert (out / name).stat().st_size > 0, name
-    assert (out / "figure_6_z.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (out / "figure_7_z.pdf").read_bytes()[:5] == b"%PDF-"
+    assert (out / "figure_6.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "figure_9.pdf").read_bytes()[:5] == b"%PDF-"
     summary = (out / "summary.md").read_text(encoding="utf-8")
-    assert "Table II" in summary and "paper_like" in summary
+    assert "Table II" in summary and "paper_like" in summary and "Engraving verification" in summary
+    assert "![figure_8](figure_8.png)" in summary
+    assert r"\begin{tabular}" in (out / "table2.tex").read_text()
+    comp = (out / "engraving_compensated.gcode").read_text()
+    plain = (out / "engraving_uncompensated.gcode").read_text()
+    assert comp != plain and "compensat" in comp.splitlines()[0].lower() + comp[:2000].lower()
 
 
 def test_demo_table2_columns_and_rows(quick_demo):
     _, out = quick_demo
     t = pd.read_csv(out / "table2.csv")
-    assert list(t.columns[:6]) == TABLE2
+    assert list(t.columns[:7]) == TABLE2
     rows = set(zip(t["stage"], t["scheme"]))
     for row in [("before", "none"), ("after", "cubic"), ("after", "bicubic"), ("after", "bilinear"),
                 ("after", "oracle")]:
         assert row in rows, row
     assert set(t["direction"]) == {"x", "y", "z"}
+    assert set(t["setup"]) == {"indicator", "camera_laser", "engraving"}
     assert (t["points"] > 0).all()
     for d in "xyz":
-        td = t[t["direction"] == d]
+        td = t[(t["direction"] == d) & (t["setup"] != "engraving")]
         assert set(zip(td["stage"], td["scheme"])) >= {("before", "none"), ("after", "cubic"), ("after", "oracle")}
         before = td[(td["stage"] == "before")]["mean_abs"].iloc[0]
         after = td[(td["stage"] == "after")]
@@ -114,3 +121,20 @@ def test_unknown_command_and_conflicting_flags_are_usage_errors(capsys):
     with pytest.raises(SystemExit) as info:
         main(["demo", "--quick", "--paper"])
     assert info.value.code == 2
+
+
+def test_demo_engraving_agrees_with_the_camera_laser_verification(quick_demo):
+    """The second, independent instrument (engraved sheet, scanner) sees what the camera-laser sees."""
+    _, out = quick_demo
+    t = pd.read_csv(out / "table2.csv")
+    eng = t[t["setup"] == "engraving"]
+    assert set(zip(eng["direction"], eng["stage"])) == {("x", "before"), ("y", "before"), ("x", "after"),
+                                                        ("y", "after")}
+    scheme = eng[eng["stage"] == "after"]["scheme"].iloc[0]
+    for d in "xy":
+        e = eng[eng["direction"] == d].set_index("stage")["mean_abs"]
+        cam = t[(t["setup"] == "camera_laser") & (t["direction"] == d)]
+        c_before = cam[cam["stage"] == "before"]["mean_abs"].iloc[0]
+        c_after = cam[(cam["stage"] == "after") & (cam["scheme"] == scheme)]["mean_abs"].iloc[0]
+        assert e["before"] > 0.3 and abs(e["before"] - c_before) < 0.25, d
+        assert e["after"] < e["before"] / 10 and abs(e["after"] - c_after) < 0.02, d
