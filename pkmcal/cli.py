@@ -91,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_board_parser(sub)
     from . import cli_compensate
     cli_compensate.add_parser(sub)
+    from . import cli_engrave
+    cli_engrave.add_parser(sub)
     from . import cli_firmware
     cli_firmware.add_parser(sub)
     return ap

@@ -1,0 +1,134 @@
+"""``pkmcal engrave``: the engraving verification on a real machine (section 3.3).
+
+``pkmcal engrave gcode`` writes the two jobs (uncompensated, and compensated with a saved
+map) and a job file that records the grid; ``pkmcal engrave process`` reads a scanned
+sheet and writes its deviations (Δx_v, Δy_v), Figure 8 or 9 and the Table II rows.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+__all__ = ["add_parser", "JOB_FILE"]
+
+JOB_FILE = "engraving_job.json"
+
+
+def _gcode(args) -> int:
+    from ._atomic import atomic_write
+    from .compensation import Compensation
+    from .engraving import engraving_fiducials, engraving_gcode, engraving_grid
+
+    out = Path(args.out)
+    points = engraving_grid(args.spacing, args.radius, (args.sheet[0], args.sheet[1]), margin=args.margin)
+    fid = engraving_fiducials(points, args.spacing)
+    kw = dict(fiducials=fid, dialect=args.dialect, dwell_ms=args.dwell_ms, z=args.z, feed=args.feed,
+              mark=args.mark)
+    if args.power is not None:
+        kw["power"] = args.power
+    written = []
+    out.mkdir(parents=True, exist_ok=True)
+    plain = out / "engraving_uncompensated.gcode"
+    atomic_write(plain, engraving_gcode(points, None, **kw))
+    written.append(plain)
+    if args.map:
+        comp = Compensation.load(args.map)
+        comp_file = out / "engraving_compensated.gcode"
+        atomic_write(comp_file, engraving_gcode(points, comp, compensation_file=args.map,
+                                                extrapolate=args.extrapolate, **kw))
+        written.append(comp_file)
+    job = {"spacing": args.spacing, "radius": args.radius, "sheet": list(args.sheet), "margin": args.margin,
+           "points": int(len(points)), "z": args.z, "map": str(args.map) if args.map else None}
+    atomic_write(out / JOB_FILE, json.dumps(job, indent=2))
+    written.append(out / JOB_FILE)
+    print(f"{len(points)} grid points and 3 orientation marks; wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _load_job(path) -> dict:
+    p = Path(path)
+    try:
+        job = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"engraving job file {p} not found: it is written by 'pkmcal engrave gcode' "
+                                f"beside the G-code ({JOB_FILE})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: not a JSON engraving job file (line {exc.lineno}: {exc.msg})") from None
+    for key in ("spacing", "radius", "sheet", "margin"):
+        if key not in job:
+            raise ValueError(f"{p}: engraving job file is missing field {key!r}; write it again with "
+                             "'pkmcal engrave gcode'")
+    return job
+
+
+def _process(args) -> int:
+    from ._atomic import atomic_write
+    from .engraving import engraving_grid, process_scan
+    from .errormap import table2_frame
+    from .plots import figure_8, figure_9, save_figure
+
+    job = _load_job(args.job)
+    points = engraving_grid(float(job["spacing"]), job["radius"], tuple(job["sheet"]), margin=float(job["margin"]))
+    if job.get("points") is not None and int(job["points"]) != len(points):
+        raise ValueError(f"{args.job}: the job file says {job['points']} grid points, but its settings give "
+                         f"{len(points)}; write it again with 'pkmcal engrave gcode'")
+    res = process_scan(args.scan, args.dpi, points, scanner_calibration=args.scanner_calibration,
+                       rotate=args.rotate, missing=args.missing, extra=args.extra, compensated=args.compensated,
+                       z=float(job.get("z", 0.0)))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = "engraving_after" if args.compensated else "engraving_before"
+    res.error_x.save(out / f"{stem}_x.csv")
+    res.error_y.save(out / f"{stem}_y.csv")
+    stage = "after" if args.compensated else "before"
+    rows = table2_frame(res.table2_rows(stage, args.scheme if args.compensated else "none"))
+    atomic_write(out / f"{stem}_table2.csv", rows.to_csv(index=False, float_format="%.6f"))
+    fig = (figure_9 if args.compensated else figure_8)(
+        res.nominal, {"x": res.error_x.deviation, "y": res.error_y.deviation})
+    save_figure(fig, out / ("figure_9" if args.compensated else "figure_8"))
+    r = res.registration
+    s = res.stats()
+    print(f"{r.n_points} points found ({r.n_missing} missing, {r.n_extra} extra); rotation {r.rotation_deg:.3f} deg, "
+          f"scale x {r.sx:.5f}, y {r.sy:.5f}; mean |dx| {s['x']['mean_abs']:.4f} mm, |dy| {s['y']['mean_abs']:.4f} mm, "
+          f"max {s['x']['max_abs']:.4f} / {s['y']['max_abs']:.4f} mm; wrote {out}/")
+    return 0
+
+
+def add_parser(sub) -> None:
+    e = sub.add_parser("engrave", help="the engraving verification: write the jobs, process the scanned sheets")
+    esub = e.add_subparsers(dest="engrave_command", required=True)
+
+    g = esub.add_parser("gcode", help="write the engraving jobs (uncompensated, and compensated with --map)")
+    g.add_argument("-o", "--out", required=True, metavar="DIR", help="folder for the G-code and the job file")
+    g.add_argument("--map", metavar="FILE", help="compensation JSON: also write the compensated job")
+    g.add_argument("--spacing", type=float, default=4.0, metavar="MM", help="grid spacing [mm] (default 4)")
+    g.add_argument("--radius", type=float, default=127.49, metavar="MM",
+                   help="workspace circle radius [mm] (default 127.49, the paper's)")
+    g.add_argument("--sheet", type=float, nargs=2, default=(297.0, 210.0), metavar=("X_MM", "Y_MM"),
+                   help="sheet size along x and y [mm] (default A4 landscape, 297 210)")
+    g.add_argument("--margin", type=float, default=10.0, metavar="MM", help="clear border on the sheet [mm]")
+    g.add_argument("--dialect", choices=("marlin", "reprap", "grbl"), default="marlin")
+    g.add_argument("--power", type=float, help="laser power value written in the laser-on command")
+    g.add_argument("--dwell-ms", type=float, default=50.0, help="burn time of a dot [ms] (default 50)")
+    g.add_argument("--z", type=float, default=0.0, metavar="MM", help="engraving height [mm] (default 0)")
+    g.add_argument("--feed", type=float, default=3000.0, metavar="MM_PER_MIN", help="travel feed (default 3000)")
+    g.add_argument("--mark", choices=("dot", "cross"), default="dot")
+    g.add_argument("--extrapolate", action="store_true", help="allow grid points outside the calibrated region")
+    g.set_defaults(func=_gcode)
+
+    p = esub.add_parser("process", help="find the engraved points on a scan and write their deviations")
+    p.add_argument("scan", help="the scanned sheet: greyscale PNG or TIFF, no auto-crop or deskew")
+    p.add_argument("--dpi", type=float, required=True, help="resolution the sheet was scanned at (the paper: 1200)")
+    p.add_argument("--job", required=True, metavar="FILE", help=f"the {JOB_FILE} written by 'pkmcal engrave gcode'")
+    p.add_argument("--compensated", action="store_true", help="the sheet was engraved with the compensated job")
+    p.add_argument("--scheme", default="compensated", help="scheme name for the Table II row of a compensated sheet")
+    p.add_argument("--scanner-calibration", metavar="FILE", help="scanner calibration JSON (see docs/engraving.md)")
+    p.add_argument("--rotate", type=int, choices=(0, 90, 180, 270), default=0,
+                   help="accept a scan turned this much (the error message of a turned scan says which)")
+    p.add_argument("--missing", choices=("error", "drop"), default="error",
+                   help="grid points without a mark: refuse (default) or leave them out")
+    p.add_argument("--extra", choices=("error", "ignore"), default="error",
+                   help="marks without a grid point (dust): refuse (default) or ignore them")
+    p.add_argument("-o", "--out", required=True, metavar="DIR", help="folder for the maps, the figure and the rows")
+    p.set_defaults(func=_process)
