@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import ast
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -146,18 +145,16 @@ def test_the_guard_check_sees_an_unguarded_oracle():
     assert _is_sim_test(good.body[0].test) and not _is_sim_test(ast.parse('BACKEND == "real"').body[0].value)
 
 
-def _helper_source(name: str) -> str:
-    for c in code_cells(load(name)):
-        src = code(c)
-        if "def from_this_rig(" in src:
-            start = src.index("RIG_NAME = ")
-            return src[start:src.index("return newest", start)]
-    raise AssertionError(f"{name}: no from_this_rig cell")
-
-
-def test_every_notebook_chooses_its_inputs_the_same_way():
-    sources = {name: _helper_source(name) for name in CHOOSES_INPUTS}
-    assert len(set(sources.values())) == 1, "the copies of from_this_rig differ: " + ", ".join(sources)
+def test_the_inputs_are_chosen_by_the_library():
+    """input_for_rig comes from pkmcal.recordings (tested in test_recordings.py); no notebook keeps a copy."""
+    for name in CHOOSES_INPUTS:
+        sources = [code(c) for c in code_cells(load(name))]
+        imports = [node for s in sources for node in ast.walk(ast.parse(s)) if isinstance(node, ast.ImportFrom)
+                   and node.module == "pkmcal.recordings" and any(a.name == "input_for_rig" for a in node.names)]
+        assert len(imports) == 1, f"{name}: `from pkmcal.recordings import input_for_rig` should appear once"
+        defined = {node.name for s in sources for node in ast.walk(ast.parse(s)) if isinstance(node, ast.FunctionDef)}
+        assert not defined & {"recorded_on", "from_this_rig", "input_for_rig"}, f"{name} defines {defined}"
+        assert sum(s.count("input_for_rig(") for s in sources) >= 2, f"{name} does not call input_for_rig"
 
 
 def test_outputs_are_stripped():
@@ -342,86 +339,3 @@ def test_the_real_backend_checks_the_camera_size_of_the_intrinsics(work):
     with pytest.raises(ValueError, match=r"holds for 640 x 480 px, the camera gives 700 x 875 px: calibrate it at "
                                          r"this size \(notebook 01\)"):
         run_cells("03_xy_measurement", ["02", "02c", "06"], REAL_TWIN)
-
-
-# ------------------------------------------------------------------ from_this_rig, the choice of the inputs
-
-def _fake_session(folder: Path, rig_name: str, finished: bool = True, mtime: float | None = None) -> Path:
-    """A folder with the two metadata fields from_this_rig reads (a real session has them, see above)."""
-    folder.mkdir(parents=True)
-    meta = folder / "metadata.json"
-    meta.write_text(json.dumps({"identity": {"machine": rig_name},
-                                "finished": "2026-01-01T00:00:00+00:00" if finished else None}))
-    if mtime is not None:
-        os.utime(meta, (mtime, mtime))
-    return folder
-
-
-@pytest.fixture
-def chooser(tmp_path):
-    """Notebook 05's from_this_rig with BACKEND = "real", RIG_FILE = sim.toml and WORK = tmp_path."""
-    ns = {"BACKEND": "real", "RIG_FILE": SIM_RIG, "DATA": ROOT / "data", "WORK": tmp_path, "HERE": NOTEBOOKS,
-          "Path": Path, "json": json, "load_rig_file": load_rig_file}
-    exec(_helper_source("05_fitting_and_compensation") + "return newest\n", ns)
-    assert ns["RIG_NAME"] == "paper-like-twin"
-    return ns
-
-
-SAMPLE_Z = ROOT / "data" / "sample_z_session"
-
-
-def test_a_sample_is_replaced_by_the_newest_finished_session_of_the_rig(chooser, tmp_path, capsys):
-    z = tmp_path / "02_z_measurement"
-    old = _fake_session(z / "a" / "z", "paper-like-twin", mtime=1_000_000)
-    new = _fake_session(z / "b" / "z", "paper-like-twin", mtime=2_000_000)
-    _fake_session(z / "c" / "z", "paper-like-twin", finished=False, mtime=3_000_000)   # interrupted
-    _fake_session(z / "d" / "z", "another-rig", mtime=4_000_000)
-    _fake_session(z / "e" / "resume_demo", "paper-like-twin", mtime=5_000_000)        # not a z session folder
-    choose = chooser["from_this_rig"]
-    assert choose("SESSION", SAMPLE_Z, "02_z_measurement/*/z", "notebook 02") == new
-    out = capsys.readouterr().out
-    assert str(new) in out and "sample_z_session of data/ is a simulated sample" in out
-    assert choose("SESSION", old, "02_z_measurement/*/z", "notebook 02") == old, "a session of the rig is kept"
-
-
-def test_need_filters_the_candidates(chooser, tmp_path):
-    z = tmp_path / "03_xy_measurement"
-    with_results = _fake_session(z / "a" / "xy", "paper-like-twin", mtime=1_000_000)
-    (with_results / "xy_results.csv").write_text("")
-    _fake_session(z / "b" / "xy", "paper-like-twin", mtime=2_000_000)                 # not processed
-    got = chooser["from_this_rig"]("XY_SESSION", ROOT / "data" / "sample_xy_session", "03_xy_measurement/*/xy",
-                                   "notebook 03", need=lambda p: (p / "xy_results.csv").is_file())
-    assert got == with_results
-
-
-def test_no_session_of_the_rig_says_which_notebook_to_run(chooser, tmp_path):
-    _fake_session(tmp_path / "02_z_measurement" / "a" / "z", "another-rig")
-    with pytest.raises(FileNotFoundError, match=r"SESSION = .*sample_z_session is not a finished recording of the "
-                                                r"rig 'paper-like-twin'.*run notebook 02 with BACKEND = \"real\""):
-        chooser["from_this_rig"]("SESSION", SAMPLE_Z, "02_z_measurement/*/z", "notebook 02")
-
-
-def test_an_explicit_input_of_another_rig_is_refused(chooser, tmp_path):
-    theirs = _fake_session(tmp_path / "elsewhere" / "z", "another-rig")
-    _fake_session(tmp_path / "02_z_measurement" / "a" / "z", "paper-like-twin")
-    with pytest.raises(ValueError, match=r"SESSION = .*elsewhere/z is not a finished recording of the rig "
-                                         r"'paper-like-twin'.*recorded on: another-rig"):
-        chooser["from_this_rig"]("SESSION", theirs, "02_z_measurement/*/z", "notebook 02")
-    unfinished = _fake_session(tmp_path / "elsewhere2" / "z", "paper-like-twin", finished=False)
-    with pytest.raises(ValueError, match=r"recorded on: unknown, or unfinished\): set SESSION in the first cell"):
-        chooser["from_this_rig"]("SESSION", unfinished, "02_z_measurement/*/z", "notebook 02")
-
-
-def test_intrinsics_belong_to_a_rig_through_their_rig_json(chooser, tmp_path):
-    mine = _intrinsics_for("paper-like-twin", tmp_path / "01_camera_intrinsics" / "a")
-    _intrinsics_for(None, tmp_path / "01_camera_intrinsics" / "b")
-    _intrinsics_for("another-rig", tmp_path / "01_camera_intrinsics" / "c")
-    got = chooser["from_this_rig"]("INTRINSICS", ROOT / "data" / "camera_intrinsics.json",
-                                   "01_camera_intrinsics/*/camera_intrinsics.json", "notebook 01")
-    assert got == mine
-
-
-def test_the_sim_backend_uses_the_paths_as_given(chooser, tmp_path):
-    chooser["BACKEND"] = "sim"
-    assert chooser["from_this_rig"]("SESSION", SAMPLE_Z, "02_z_measurement/*/z", "notebook 02") == SAMPLE_Z
-    assert chooser["from_this_rig"]("SESSION", tmp_path / "nowhere", "x/*", "notebook 02") == tmp_path / "nowhere"
