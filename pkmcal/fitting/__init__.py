@@ -6,6 +6,14 @@
 - ``"poly"``: :class:`PolynomialFitter` with a ``degree`` keyword;
 - ``"bilinear"``: :class:`BilinearGridFitter` (section 4, 4 neighbouring nodes);
 - ``"bicubic"``: :class:`BicubicGridFitter`.
+
+Scattered-data, Gaussian-process and model-based schemes:
+
+- ``"rbf"``: :class:`RBFFitter` (radial basis functions, smoothing by GCV);
+- ``"clough_tocher"``: :class:`CloughTocherFitter` (C1 cubic on a triangulation);
+- ``"gp"``: :class:`GaussianProcessFitter` (kriging, with a predictive std);
+- ``"model"``: :class:`ModelFitter` (the identified delta geometry, :mod:`pkmcal.identify`);
+- ``"hybrid"``: :class:`HybridFitter` (model plus a modeless scheme on its residual).
 """
 
 from __future__ import annotations
@@ -52,6 +60,22 @@ _FROM_DICT["mesh_klipper"] = KlipperMeshFitter.from_dict
 __all__ += ["RRFMeshFitter", "KlipperMeshFitter"]
 
 # --- scattered-data, Gaussian-process and model-based schemes ---
+from .gp import GaussianProcessFitter  # noqa: E402
+from .model import HybridFitter, ModelFitter  # noqa: E402
+from .rbf import RBFFitter  # noqa: E402
+from .scattered import CloughTocherFitter  # noqa: E402
+
+SCHEMES["rbf"] = RBFFitter
+SCHEMES["clough_tocher"] = CloughTocherFitter
+SCHEMES["gp"] = GaussianProcessFitter
+SCHEMES["model"] = ModelFitter
+SCHEMES["hybrid"] = HybridFitter
+_FROM_DICT["rbf"] = RBFFitter.from_dict
+_FROM_DICT["clough_tocher"] = CloughTocherFitter.from_dict
+_FROM_DICT["gp"] = GaussianProcessFitter.from_dict
+_FROM_DICT["model"] = ModelFitter.from_dict
+_FROM_DICT["hybrid"] = HybridFitter.from_dict
+__all__ += ["RBFFitter", "CloughTocherFitter", "GaussianProcessFitter", "ModelFitter", "HybridFitter"]
 
 
 def make_fitter(name: str, **kwargs) -> Fitter:
