@@ -35,6 +35,21 @@ def load_z_map(session_path, **kwargs) -> ErrorMap:
     return z_error_map(session.records(), grid.points, meta=meta, **kwargs)
 
 
+# Schemes that model the machine: they are told which direction they fit and at which height.
+_MODEL_SCHEMES = ("model", "hybrid")
+
+
+def _scheme_kwargs(scheme, direction: str, emap: ErrorMap, kwargs: dict) -> dict:
+    if scheme not in _MODEL_SCHEMES:
+        return kwargs
+    if "geometry" not in kwargs:
+        raise ValueError(f"scheme {scheme!r} identifies the machine's geometry: pass geometry=<the controller's "
+                         "nominal DeltaGeometry> (e.g. the machine spec's nominal geometry)")
+    out = {"direction": direction, **kwargs}
+    out.setdefault("z", float(np.nanmean(emap.points[:, 2])))
+    return out
+
+
 def fit_map(emap: ErrorMap, scheme: str | Fitter = "cubic", **kwargs) -> Fitter:
     """Fit the inverse map f_m^-1 of one direction as a deviation Delta^d(x, y).
 
@@ -50,7 +65,8 @@ def fit_map(emap: ErrorMap, scheme: str | Fitter = "cubic", **kwargs) -> Fitter:
         A scheme name (``"cubic"``, ``"bilinear"``, ``"bicubic"``, ``"poly"``) or
         an unfitted Fitter.
     """
-    fitter = make_fitter(scheme, **kwargs) if isinstance(scheme, str) else scheme
+    fitter = (make_fitter(scheme, **_scheme_kwargs(scheme, emap.direction, emap, kwargs))
+              if isinstance(scheme, str) else scheme)
     ok = emap.usable
     if not ok.any():
         raise ValueError(f"the {emap.direction} error map has no usable point to fit")
@@ -124,10 +140,12 @@ def fit_xy(emap_x: ErrorMap, emap_y: ErrorMap, scheme: str = "cubic", *, iterati
     cmd = emap_x.points[ok, :2]
     phys = emap_x.physical[ok, :2]
     dev = np.column_stack([emap_x.deviation[ok], emap_y.deviation[ok]])
-    probe = make_fitter(scheme, **kwargs)
+    kx = _scheme_kwargs(scheme, "x", emap_x, kwargs)
+    ky = _scheme_kwargs(scheme, "y", emap_y, kwargs)
+    probe = make_fitter(scheme, **kx)
     if not isinstance(probe, _GridFitter):
         fx = probe.fit(phys, dev[:, 0])
-        fy = make_fitter(scheme, **kwargs).fit(phys, dev[:, 1])
+        fy = make_fitter(scheme, **ky).fit(phys, dev[:, 1])
         return fx, fy
     ex = probe.fit(cmd, -dev[:, 0])
     ey = make_fitter(scheme, **kwargs).fit(cmd, -dev[:, 1])
@@ -151,7 +169,8 @@ def xyz_compensation(emap_x: ErrorMap, emap_y: ErrorMap, emap_z: ErrorMap | None
     ``z_scheme`` defaults to ``xy_scheme``. The region is the x-y grid's circle.
     """
     fx, fy = fit_xy(emap_x, emap_y, xy_scheme, **kwargs)
-    fz = fit_map(emap_z, z_scheme or xy_scheme) if emap_z is not None else None
+    zs = z_scheme or xy_scheme
+    fz = fit_map(emap_z, zs, **(kwargs if zs in _MODEL_SCHEMES else {})) if emap_z is not None else None
     meta = {"x_scheme": fx.name, "y_scheme": fy.name, "z_scheme": fz.name if fz is not None else None,
             "xy_session": emap_x.meta.get("session"),
             "z_session": emap_z.meta.get("session") if emap_z is not None else None}

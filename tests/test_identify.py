@@ -346,3 +346,19 @@ def test_scattered_schemes_through_fit_xy(scheme, kw):
     truth = oracle.deviation(np.column_stack([h, np.zeros(len(h))]))
     err = np.column_stack([fx.predict(h), fy.predict(h)]) - truth[:, :2]
     assert np.sqrt(np.mean(err ** 2)) < 0.01 < np.sqrt(np.mean(truth[:, :2] ** 2))
+
+
+def test_xyz_compensation_with_model_schemes_fits_each_direction():
+    """calibration.xyz_compensation tells the model and hybrid fitters which direction they fit."""
+    from pkmcal.calibration import xyz_compensation
+
+    maps, oracle = make_maps(GEOMETRIC, spacing=10.0)
+    with pytest.raises(ValueError, match="geometry="):
+        xyz_compensation(maps["x"], maps["y"], maps["z"], "model")
+    comp = xyz_compensation(maps["x"], maps["y"], maps["z"], "hybrid", geometry=GEOMETRIC.nominal,
+                            residual="rbf")
+    assert [comp.fitters[d].direction for d in "xyz"] == ["x", "y", "z"]
+    h = disc_points(300, radius=110.0, seed=2)
+    t = np.column_stack([h, np.zeros(len(h))])
+    err = comp.deviation(t) - oracle.deviation(t)
+    assert np.abs(err).max() < 0.01 < np.abs(oracle.deviation(t)).max()
