@@ -73,9 +73,18 @@ def _process(args) -> int:
     if job.get("points") is not None and int(job["points"]) != len(points):
         raise ValueError(f"{args.job}: the job file says {job['points']} grid points, but its settings give "
                          f"{len(points)}; write it again with 'pkmcal engrave gcode'")
-    res = process_scan(args.scan, args.dpi, points, scanner_calibration=args.scanner_calibration,
-                       rotate=args.rotate, missing=args.missing, extra=args.extra, compensated=args.compensated,
-                       z=float(job.get("z", 0.0)))
+    from .vision.engraved import ScanError
+
+    try:
+        res = process_scan(args.scan, args.dpi, points, scanner_calibration=args.scanner_calibration,
+                           rotate=args.rotate, missing=args.missing, extra=args.extra, compensated=args.compensated,
+                           z=float(job.get("z", 0.0)))
+    except ScanError as exc:
+        # The library names its keyword arguments; on the command line they are options.
+        msg = str(exc)
+        for kw, opt in (("rotate=", "--rotate "), ("missing=", "--missing "), ("extra=", "--extra ")):
+            msg = msg.replace(f"pass {kw}", f"pass {opt}").replace(f"({kw}", f"({opt}")
+        raise type(exc)(msg) from exc
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = "engraving_after" if args.compensated else "engraving_before"

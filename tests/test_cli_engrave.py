@@ -72,7 +72,7 @@ def test_upside_down_scan_is_refused_then_accepted_with_rotate(jobs, capsys):
     capsys.readouterr()
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert "upside down" in err and "turned.png" in err and "rotate" in err
+    assert "upside down" in err and "turned.png" in err and "--rotate 180" in err
     assert not (jobs / "res_turned").exists()
     assert main(args + ["--rotate", "180"]) == 0
 

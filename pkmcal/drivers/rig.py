@@ -22,7 +22,7 @@ A rig file describes one setup, real or simulated::
     z_max = 250.0                 # [mm]
 
     [safety]
-    max_correction = 3.0          # [mm] largest correction a compensation may add
+    max_correction = 4.0          # [mm] largest correction a compensation may add
 
     [indicator]
     driver = "digimatic"
@@ -177,8 +177,8 @@ class RigConfig:
 
     @property
     def max_correction(self) -> float:
-        """Largest correction a compensation may add [mm] (``[safety] max_correction``, default 3)."""
-        return float(self.safety.get("max_correction", 3.0))
+        """Largest correction a compensation may add [mm] (``[safety] max_correction``, default 4)."""
+        return float(self.safety.get("max_correction", 4.0))
 
     def describe(self) -> dict:
         """What the file says, for session metadata and notebooks (secrets left out)."""
@@ -432,7 +432,7 @@ class HardwareRig(Rig):
     """
 
     envelope: Any = None
-    max_correction: float = 3.0
+    max_correction: float = 4.0
     config: RigConfig | None = None
 
     def close(self) -> None:

@@ -175,14 +175,14 @@ class SafeCompensatedMachine(CompensatedMachine):
     compensation : Compensation
         Anything with ``command_from_physical(targets (N, 3), extrapolate=) -> (N, 3)``.
     max_correction : float
-        Largest allowed correction [mm] (default 3 mm: above the paper's
-        largest error, 2.7 mm).
+        Largest allowed correction [mm] (default 4 mm: above the paper's
+        largest error per axis, 2.7 mm, which combined over x, y and z reaches about 3.2 mm).
     extrapolate : bool
         Passed to the compensation.
     envelope : Envelope, optional
     """
 
-    def __init__(self, machine, compensation, *, max_correction: float = 3.0, extrapolate: bool = False,
+    def __init__(self, machine, compensation, *, max_correction: float = 4.0, extrapolate: bool = False,
                  envelope: Envelope | None = None):
         super().__init__(machine, compensation, extrapolate=extrapolate)
         self.max_correction = _check_limit(max_correction)
@@ -212,7 +212,7 @@ class SafeCompensatedMachine(CompensatedMachine):
         self._target = target
 
 
-def check_compensation(compensation, region_points, max_correction: float = 3.0, *, envelope=None,
+def check_compensation(compensation, region_points, max_correction: float = 4.0, *, envelope=None,
                        extrapolate: bool = False, source: str | None = None) -> float:
     """Validate a whole compensation at load time.
 
