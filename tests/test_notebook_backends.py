@@ -234,7 +234,7 @@ def test_notebook_02_over_emulated_devices_of_the_example_rig_file(work):
         run_cells("02_z_measurement", ["04", "06", "08"], params, ns)
         rig = ns["rig"]
         assert isinstance(rig, HardwareRig) and isinstance(rig.machine, GcodeController)
-        assert rig.name == "marlin-delta" and rig.max_correction == 3.0
+        assert rig.name == "marlin-delta" and rig.max_correction == 4.0
         records = ns["session"].records()
         assert len(records) == 37 + 10 and ns["session"].metadata["identity"]["machine"] == "marlin-delta"
         assert (records["reading"] > 0.05).all() and (records["reading"] < 12.65).all()
