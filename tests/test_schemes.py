@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.interpolate import RBFInterpolator
 
 from pkmcal.compensation import Compensation, Region
 from pkmcal.fitting import (SCHEMES, CloughTocherFitter, GaussianProcessFitter, HybridFitter, ModelFitter,
@@ -77,20 +78,102 @@ def test_rbf_reproduces_its_polynomial_exactly():
     np.testing.assert_allclose(f.predict(h), 0.3 + 0.002 * h[:, 0] - 0.001 * h[:, 1], rtol=0, atol=1e-9)
 
 
-def test_gcv_closed_form_equals_its_definition():
+@pytest.mark.parametrize("layout", ["scattered", "lattice"])
+def test_gcv_closed_form_equals_its_definition(layout):
     rng = np.random.default_rng(0)
-    pts = rng.uniform(-50, 50, (60, 2))
-    y = np.sin(pts[:, 0] / 20) + 0.01 * rng.normal(size=60)
-    from scipy.interpolate import RBFInterpolator
+    # A lattice is mirror-symmetric: there the GCV is the sum over four symmetry blocks.
+    pts = rng.uniform(-50, 50, (60, 2)) if layout == "scattered" else CircularGrid(20.0, 5.0).points[:, :2]
+    n = len(pts)
+    y = np.sin(pts[:, 0] / 20) + 0.3 * np.cos(pts[:, 1] / 15) + 0.01 * rng.normal(size=n)
     for kernel, eps, degree in [("thin_plate_spline", 1.0, 1), ("gaussian", 0.05, -1), ("quintic", 1.0, 2)]:
         g = _GCV(pts, y, kernel, eps, degree)
+        assert g.group_order == (1 if layout == "scattered" else 4)
         for lam in (1e-3 * g.scale, 0.1 * g.scale):
             # The influence matrix A column by column: the fit to a unit vector.
-            A = np.column_stack([RBFInterpolator(pts, np.eye(60)[i], kernel=kernel, epsilon=eps, degree=degree,
-                                                 smoothing=lam)(pts) for i in range(60)])
+            A = np.column_stack([RBFInterpolator(pts, np.eye(n)[i], kernel=kernel, epsilon=eps, degree=degree,
+                                                 smoothing=lam)(pts) for i in range(n)])
             r = y - A @ y
-            direct = 60 * (r @ r) / np.trace(np.eye(60) - A) ** 2
+            direct = n * (r @ r) / np.trace(np.eye(n) - A) ** 2
             assert g.score(lam) == pytest.approx(direct, rel=1e-7)
+
+
+def smooth_random_fn(rng):
+    """A random smooth function of x-y [mm]: a cubic plus three Gaussian bumps, values ~0.1 mm."""
+    poly = rng.normal(0, 0.05, 10)
+    centres, widths, heights = rng.uniform(-80, 80, (3, 2)), rng.uniform(25, 60, 3), rng.normal(0, 0.1, 3)
+
+    def fn(p):
+        x, y = p[:, 0] / 100.0, p[:, 1] / 100.0
+        terms = [(k, i) for k in range(4) for i in range(k + 1)]
+        out = sum(c * x ** i * y ** (k - i) for c, (k, i) in zip(poly, terms))
+        for c, w, h in zip(centres, widths, heights):
+            out = out + h * np.exp(-((p[:, 0] - c[0]) ** 2 + (p[:, 1] - c[1]) ** 2) / (2 * w * w))
+        return out
+    return fn
+
+
+@pytest.mark.parametrize("kernel", list(RBF_KERNELS))
+@pytest.mark.parametrize("layout", ["lattice", "scattered"])
+def test_rbf_equals_scipy_interpolator_at_the_chosen_smoothing(kernel, layout):
+    rng = np.random.default_rng(21)
+    pts = GRID10 if layout == "lattice" else GRID10 + rng.uniform(-3, 3, GRID10.shape)
+    fn = smooth_random_fn(rng)
+    vals = fn(pts) + rng.normal(0, 1e-3, len(pts))
+    f = RBFFitter(kernel=kernel).fit(pts, vals)
+    assert f.result_["symmetry_blocks"] == (4 if layout == "lattice" else 1)
+    assert f.smoothing_ > 0
+    ref = RBFInterpolator(pts, vals, kernel=kernel, smoothing=f.smoothing_, epsilon=f.epsilon_, degree=f.degree_)
+    h = np.vstack([held_out(400), pts[:50]])
+    want = ref(h)
+    np.testing.assert_allclose(f.predict(h), want, rtol=0, atol=1e-9 * np.max(np.abs(want)))
+    # The residual at the data is reported without evaluating there: it is -smoothing * coefficients.
+    r = ref(pts) - vals
+    assert f.result_["rms_residual"] == pytest.approx(np.sqrt(np.mean(r ** 2)), rel=1e-7)
+    assert f.result_["max_residual"] == pytest.approx(np.max(np.abs(r)), rel=1e-7)
+
+
+def test_rbf_on_the_paper_grid_equals_scipy_and_the_unsplit_system():
+    rng = np.random.default_rng(5)
+    fn = smooth_random_fn(rng)
+    vals = fn(GRID5) + rng.normal(0, 2e-3, len(GRID5))
+    f = RBFFitter().fit(GRID5, vals)
+    assert f.result_["symmetry_blocks"] == 4 and f.result_["n_points"] == 2053
+    ref = RBFInterpolator(GRID5, vals, smoothing=f.smoothing_, kernel="thin_plate_spline", degree=1)
+    h = held_out(2000, radius=127.0)
+    want = ref(h)
+    np.testing.assert_allclose(f.predict(h), want, rtol=0, atol=1e-9 * np.max(np.abs(want)))
+    # Without the symmetry split, the same GCV curve and the same chosen smoothing.
+    whole = _GCV(GRID5, vals, "thin_plate_spline", 1.0, 1, symmetry=False)
+    split = _GCV(GRID5, vals, "thin_plate_spline", 1.0, 1)
+    assert split.scale == pytest.approx(whole.scale, rel=1e-12)
+    for rel in (1e-9, 1e-6, 1e-3):
+        assert split.score(rel * whole.scale) == pytest.approx(whole.score(rel * whole.scale), rel=1e-9)
+    assert whole.score(f.smoothing_) == pytest.approx(f.result_["cv_rms"] ** 2, rel=1e-9)
+
+
+def offcentre_lattice():
+    i, j = np.meshgrid(np.arange(9), np.arange(6))
+    return np.column_stack([50.0 + 6.0 * i.ravel(), -20.0 + 7.5 * j.ravel()])
+
+
+@pytest.mark.parametrize("case, blocks", [("disc", 4), ("half disc", 2), ("off-centre rectangle", 4),
+                                          ("one point missing", 1)])
+@pytest.mark.parametrize("kernel, eps, degree", [("thin_plate_spline", 1.0, 1), ("quintic", 1.0, 2),
+                                                 ("multiquadric", 0.05, 0), ("gaussian", 0.05, -1)])
+def test_rbf_symmetry_blocks_solve_the_whole_system(case, blocks, kernel, eps, degree):
+    pts = {"disc": GRID10, "half disc": GRID10[GRID10[:, 1] > -50.0], "off-centre rectangle": offcentre_lattice(),
+           "one point missing": GRID10[1:]}[case]
+    rng = np.random.default_rng(9)
+    y = smooth_random_fn(rng)(pts) + 1e-3 * rng.normal(size=len(pts))
+    split = _GCV(pts, y, kernel, eps, degree)
+    whole = _GCV(pts, y, kernel, eps, degree, symmetry=False)
+    assert split.group_order == blocks and whole.group_order == 1
+    lam = 1e-3 * whole.scale
+    assert split.score(lam) == pytest.approx(whole.score(lam), rel=1e-9)
+    for c, p in (split.solve(lam), _GCV(pts, y, kernel, eps, degree, tridiagonal=False).solve(lam)):
+        cw, pw = whole.solve(lam)
+        np.testing.assert_allclose(c, cw, rtol=0, atol=1e-8 * np.max(np.abs(cw)))
+        np.testing.assert_allclose(p, pw, rtol=0, atol=1e-8 * max(np.max(np.abs(pw), initial=0.0), 1e-300))
 
 
 def test_rbf_cross_validation_smooths_noise_and_estimates_its_size():
@@ -127,6 +210,38 @@ def test_rbf_roundtrip_gives_identical_predictions(kw):
     assert g.smoothing_ == f.smoothing_ and g.epsilon_ == f.epsilon_
     unfitted = roundtrip(RBFFitter(kernel="cubic"))
     assert not unfitted.is_fitted and unfitted.kernel == "cubic"
+
+
+def test_rbf_saved_without_coefficients_is_refitted():
+    # Files written before the coefficients were stored: refitted with the stored smoothing.
+    f = RBFFitter().fit(GRID10, bump_fn(GRID10) + cubic_fn(GRID10))
+    d = json.loads(json.dumps(f.to_dict(), allow_nan=False))
+    assert len(d["coefficients"]) == len(GRID10) and len(d["polynomial"]) == 3
+    del d["coefficients"], d["polynomial"]
+    g = fitter_from_dict(d)
+    h = held_out(200)
+    np.testing.assert_allclose(g.predict(h), f.predict(h), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(g.coefficients_, f.coefficients_, rtol=0, atol=1e-9 * np.max(np.abs(f.coefficients_)))
+
+
+def test_rbf_bad_stored_coefficients_raise_clear_errors():
+    d = RBFFitter().fit(GRID10, bump_fn(GRID10)).to_dict()
+    with pytest.raises(ValueError, match=rf"'coefficients' must have one entry per point \({len(GRID10)}\)"):
+        fitter_from_dict({**d, "coefficients": d["coefficients"][:-1]})
+    with pytest.raises(ValueError, match="'polynomial' 3 for degree 1"):
+        fitter_from_dict({**d, "polynomial": [0.0]})
+    with pytest.raises(ValueError, match="must be finite"):
+        fitter_from_dict({**d, "coefficients": [None] * len(GRID10)})
+    with pytest.raises(ValueError, match="missing field 'polynomial'"):
+        fitter_from_dict({k: v for k, v in d.items() if k != "polynomial"})
+
+
+@pytest.mark.parametrize("smoothing", ["cv", 0.0, 1.0])
+def test_rbf_collinear_points_raise_a_clear_error(smoothing):
+    t = np.linspace(-50.0, 50.0, 12)
+    for pts in (np.column_stack([t, 0.5 * t + 3.0]), np.column_stack([t, np.zeros_like(t)])):
+        with pytest.raises(ValueError, match="singular.*collinear"):
+            RBFFitter(smoothing=smoothing).fit(pts, np.sin(t / 20))
 
 
 def test_rbf_bad_inputs_raise_clear_errors():
