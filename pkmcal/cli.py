@@ -89,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-progress", action="store_true", help="no progress bars")
     d.set_defaults(func=_demo)
     add_board_parser(sub)
+    from . import cli_compare
+    cli_compare.add_parser(sub)
     from . import cli_compensate
     cli_compensate.add_parser(sub)
     from . import cli_engrave

@@ -1,0 +1,370 @@
+"""Ground-truth evaluation on simulated machines: for studies and benchmarks only.
+
+Everything here reads the simulator's hidden truth (where the tool really is,
+the exact error field) and therefore works **only on a simulated rig**
+(:func:`pkmcal.drivers.open_sim_rig`). It is never part of a calibration: a
+real machine has no truth to read. Three tools:
+
+- :func:`true_verification`: a verification run that drives the simulated
+  machine (``rig.machine`` through :class:`~pkmcal.drivers.CompensatedMachine`,
+  so backlash and repeatability are real) along the verification path and
+  records the *true* deviation r^target - r^p at every stop, without camera or
+  indicator noise. A fast stand-in (seconds instead of an hour of images) for
+  the image-based x-y verification of :func:`pkmcal.calibration.verify_xy`, and
+  a noise-free one for :func:`pkmcal.calibration.verify_z`.
+- :func:`oracle_compensations`: the oracle (:class:`~pkmcal.sim.OracleCompensation`)
+  wrapped for :class:`~pkmcal.drivers.CompensatedMachine`, one per path (the z
+  path feeds down onto the table, the x-y path approaches from all sides), so
+  that ``true_verification(rig, "oracle", grid)`` gives the noise floor under
+  the same run conditions as any scheme.
+- :func:`direct_xy_maps`: a *measurement model* of the camera-laser x-y scan:
+  the machine really moves along the x-y path (its backlash, repeatability and
+  motion time are real), and at each stop the spot's true board position plus
+  Gaussian localisation noise (sigma ~0.003 mm, the image pipeline's accuracy
+  in ``benchmarks/bench_vision.py``) replaces the image processing. The
+  readings then go through the same square unwrapping, rigid board datum and
+  outlier rejection as real images (:func:`pkmcal.xyprocess.xy_error_maps`).
+  It is not the image pipeline: it has no black-square bias of the laser spot
+  and no detection failures, and it writes no images.
+
+Frames, as in the measured maps: z is the height above the table relative to
+the uncompensated datum touch at the grid centre (what the indicator sees,
+without its noise and resolution); x and y are, by default, the board frame
+aligned to the machine by a rigid least-squares fit over all stops, as the
+image-based verification does (``xy_datum="rigid"``): a rotation or shift of
+the whole field cannot be told from the board's placement and is not an error.
+``xy_datum=None`` gives the deviation in the simulator's world frame.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from ..drivers.base import CompensatedMachine
+from ..errormap import ErrorMap
+from ..workspace import CircularGrid, cycle_plan
+from .oracle import OracleCompensation
+
+__all__ = ["OracleForMachine", "oracle_compensations", "true_verification", "direct_xy_maps", "VISION_SIGMA",
+           "PATHS"]
+
+VISION_SIGMA = 0.003
+"""Default localisation noise of :func:`direct_xy_maps` [mm] per axis (benchmarks/bench_vision: 0.002-0.004)."""
+PATHS = ("xy", "z")
+
+
+def _world(rig):
+    world = getattr(rig, "world", None)
+    if world is None:
+        raise ValueError("ground-truth evaluation needs a simulated rig (pkmcal.drivers.open_sim_rig): this rig "
+                         f"({getattr(rig, 'name', rig)!r}) has no simulated world to read the truth from")
+    return world
+
+
+class OracleForMachine:
+    """:class:`OracleCompensation` as a compensation for :class:`CompensatedMachine`.
+
+    The oracle inverts the true position map everywhere (it needs no region),
+    so ``extrapolate`` is accepted and ignored.
+
+    Parameters
+    ----------
+    oracle : OracleCompensation
+    """
+
+    name = "oracle"
+
+    def __init__(self, oracle: OracleCompensation):
+        self.oracle = oracle
+
+    def command_from_physical(self, targets, *, extrapolate: bool = False) -> np.ndarray:
+        """(N, 3) or (3,) physical targets -> commands [mm]."""
+        return self.oracle.command_from_physical(targets, extrapolate=True)
+
+
+def oracle_compensations(rig) -> dict[str, OracleForMachine]:
+    """The oracle for each verification path: ``{"xy": ..., "z": ...}``.
+
+    The z path feeds down onto the table at every point, so the z oracle
+    inverts the map for carriages approached from above (directions -1); the
+    x-y path approaches points from every side, so its oracle takes the
+    mid-backlash position (directions 0). Ground truth.
+    """
+    world = _world(rig)
+    return {"xy": OracleForMachine(OracleCompensation(world, directions=(0.0, 0.0, 0.0))),
+            "z": OracleForMachine(OracleCompensation(world))}
+
+
+class _Precomputed:
+    """A compensation with the commands of a known path computed in one vectorised call.
+
+    CompensatedMachine asks for one target at a time; evaluating a fitter (or
+    the oracle's fixed-point inversion) point by point costs more than the
+    simulated move. The commands are the same function of the targets, so the
+    run is identical; unknown targets fall through to the wrapped compensation.
+    """
+
+    def __init__(self, compensation, targets: np.ndarray, extrapolate: bool):
+        self.inner = compensation
+        self.name = getattr(compensation, "name", None) or type(compensation).__name__
+        t = np.ascontiguousarray(np.asarray(targets, dtype=float))
+        cmds = np.asarray(compensation.command_from_physical(t, extrapolate=extrapolate), dtype=float)
+        self._lut = {row.tobytes(): c for row, c in zip(t, cmds)}
+
+    def command_from_physical(self, targets, *, extrapolate: bool = False) -> np.ndarray:
+        t = np.asarray(targets, dtype=float)
+        single = t.ndim == 1
+        t2 = np.ascontiguousarray(np.atleast_2d(t))
+        out = np.empty_like(t2)
+        for i, row in enumerate(t2):
+            c = self._lut.get(row.tobytes())
+            out[i] = c if c is not None else self.inner.command_from_physical(row[None, :],
+                                                                              extrapolate=extrapolate)[0]
+        return out[0] if single else out
+
+
+def _resolve(compensation, rig, path: str):
+    if isinstance(compensation, str):
+        if compensation != "oracle":
+            raise ValueError(f"compensation must be a Compensation, a mapping {{'xy': ..., 'z': ...}}, 'oracle' or "
+                             f"None, got the string {compensation!r}")
+        return oracle_compensations(rig)[path]
+    if isinstance(compensation, OracleCompensation):
+        return OracleForMachine(compensation)
+    if isinstance(compensation, Mapping):
+        if path not in compensation:
+            raise ValueError(f"the compensation mapping has no entry for the {path!r} path; give "
+                             f"{{'xy': ..., 'z': ...}}")
+        return _resolve(compensation[path], rig, path)
+    return compensation
+
+
+def _aggregate(direction: str, grid: CircularGrid, point: np.ndarray, dev: np.ndarray, meta: dict,
+               physical: np.ndarray | None = None) -> ErrorMap:
+    n = grid.size
+    count = np.bincount(point, minlength=n)
+    s = np.bincount(point, weights=dev, minlength=n)
+    s2 = np.bincount(point, weights=dev * dev, minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(count > 0, s / count, np.nan)
+        var = np.where(count > 1, (s2 - count * mean ** 2) / np.maximum(count - 1, 1), 0.0)
+    spread = np.where(count > 0, np.sqrt(np.maximum(var, 0.0)), np.nan)
+    flags = np.where(count > 0, "", "missing").astype(object)
+    phys = None
+    if physical is not None:
+        phys = np.full((n, 3), np.nan)
+        for k in range(2):
+            phys[:, k] = np.where(count > 0, np.bincount(point, weights=physical[:, k], minlength=n) /
+                                  np.maximum(count, 1), np.nan)
+        phys[:, 2] = grid.points[:, 2]
+    return ErrorMap(direction, grid.points, mean, spread, count.astype(int), np.zeros(n, dtype=int), flags,
+                    dict(meta), phys)
+
+
+def _xy_stops(grid: CircularGrid, cycles: int, directions: str) -> list[tuple[int, str, int, int]]:
+    return [(c, d, k, int(p)) for c, d, order in cycle_plan(grid, cycles, directions) for k, p in enumerate(order)]
+
+
+def _run_xy_path(rig, compensation, grid: CircularGrid, cycles: int, directions: str, extrapolate: bool,
+                 progress: bool, desc: str, on_stop) -> float:
+    """Drive the x-y path (home, then move + settle at each stop); call ``on_stop(cycle, dir, seq, point)``."""
+    world = _world(rig)
+    stops = _xy_stops(grid, cycles, directions)
+    machine = rig.machine
+    if compensation is not None:
+        machine = CompensatedMachine(rig.machine, _Precomputed(compensation, grid.points, extrapolate),
+                                     extrapolate=extrapolate)
+    t0 = world.time
+    machine.home()
+    pts = grid.points
+    for c, d, k, p in tqdm(stops, disable=not progress, desc=desc, unit="pt"):
+        machine.move_to(pts[p])
+        machine.wait_until_stopped()
+        on_stop(c, d, k, p)
+    return world.time - t0
+
+
+def true_verification(rig, compensation, grid: CircularGrid, *, cycles: int = 1, directions=("x", "y", "z"),
+                      xy_datum: str | None = "rigid", retreat: float = 10.0, feed_speed: float = 10.0,
+                      datum_touches: int = 10, extrapolate: bool = False, progress: bool = False) -> dict:
+    """The true deviation after compensation, measured by driving the simulated machine. Ground truth.
+
+    x and y: the x-y verification path (zig-zag over ``grid``, cycles forward
+    and reverse alternately, as :func:`pkmcal.calibration.verify_xy`); at each
+    stop the true TCP position is read. z: the z verification path
+    (:func:`pkmcal.calibration.verify_z`: ``datum_touches`` uncompensated
+    touches at the grid centre, then above each point, feed down, read, retreat)
+    and the exact indicator compression is read (no noise, no quantisation).
+
+    Parameters
+    ----------
+    rig : Rig
+        A simulated rig (``open_sim_rig``); its machine really moves, its clock advances.
+    compensation : Compensation, OracleCompensation, "oracle", mapping or None
+        What the machine runs with. ``"oracle"`` uses :func:`oracle_compensations`
+        (the right oracle for each path); a mapping ``{"xy": ..., "z": ...}``
+        gives one compensation per path; None measures the raw machine.
+    grid : CircularGrid
+        Verification grid (the paper: 2.5 mm, 8161 points).
+    cycles : int
+        Passes over the grid per path.
+    directions : iterable of {"x", "y", "z"}
+        Which deviations to measure (the x-y path runs if x or y is asked for,
+        the z path if z is).
+    xy_datum : {"rigid", None}
+        ``"rigid"``: x-y positions are aligned to the targets by a rigid
+        least-squares fit over all stops (the board datum of the image-based
+        verification); None: the simulator's world frame.
+    retreat, feed_speed : z path, as :class:`pkmcal.procedures.ZScanSettings` [mm], [mm/s].
+    datum_touches : int
+        Uncompensated touches at the grid centre that define z = 0.
+    extrapolate : bool
+        Passed to the compensation (targets outside its region).
+
+    Returns
+    -------
+    dict of {direction: ErrorMap}
+        Deviation r^target - r^p [mm] per grid point, mean over the cycles
+        (``spread`` their standard deviation, ``count`` the cycles); x-y maps
+        carry the aligned physical positions. ``meta["measurement_time_s"]`` is
+        the simulated time of the path, ``meta["kind"]`` ``"true-verification"``.
+    """
+    from ..procedures import datum_index
+
+    world = _world(rig)
+    want = [d for d in ("x", "y", "z") if d in set(directions)]
+    unknown = set(directions) - {"x", "y", "z"}
+    if unknown or not want:
+        raise ValueError(f"directions must be some of 'x', 'y', 'z', got {list(directions)!r}")
+    if xy_datum not in ("rigid", None):
+        raise ValueError(f"xy_datum must be 'rigid' or None, got {xy_datum!r}")
+    if isinstance(cycles, bool) or int(cycles) != cycles or cycles < 1:
+        raise ValueError(f"cycles must be a whole number >= 1, got {cycles!r}")
+    rig.check_grid(grid)
+    meta = {"kind": "true-verification", "grid": grid.to_dict(), "source": "truth", "cycles": int(cycles),
+            "compensation": getattr(compensation, "name", None) if not isinstance(compensation, str) else compensation}
+    out: dict[str, ErrorMap] = {}
+    pts = grid.points
+    if "x" in want or "y" in want:
+        comp = _resolve(compensation, rig, "xy")
+        point, phys = [], []
+
+        def on_stop(c, d, k, p):
+            point.append(p)
+            phys.append(world.true_tcp()[:2])
+
+        t = _run_xy_path(rig, comp, grid, int(cycles), "alternate", extrapolate, progress, "true x-y", on_stop)
+        point = np.asarray(point, dtype=int)
+        phys = np.asarray(phys, dtype=float)
+        target = pts[point, :2]
+        m = dict(meta, measurement_time_s=float(t), xy_datum=xy_datum)
+        if xy_datum == "rigid":
+            from ..vision.datum import fit_rigid
+
+            T = fit_rigid(phys, target)
+            phys = T.machine_from_board(phys)
+            m["datum"] = T.to_dict()
+        for k, a in enumerate("xy"):
+            if a in want:
+                out[a] = _aggregate(a, grid, point, target[:, k] - phys[:, k], m, phys)
+    if "z" in want:
+        comp = _resolve(compensation, rig, "z")
+        up = np.array([0.0, 0.0, float(retreat)])
+        machine = rig.machine
+        if comp is not None:
+            path_targets = np.concatenate([pts, pts + up])
+            machine = CompensatedMachine(rig.machine, _Precomputed(comp, path_targets, extrapolate),
+                                         extrapolate=extrapolate)
+        t0 = world.time
+        rig.machine.home()
+        c0 = []
+        dp = pts[datum_index(grid)]
+        for _ in range(int(datum_touches)):
+            rig.machine.move_to(dp + up)
+            rig.machine.move_to(dp, speed=feed_speed)
+            rig.machine.wait_until_stopped()
+            c0.append(world.indicator_compression())
+            rig.machine.move_to(dp + up)
+        c0 = float(np.mean(c0)) if c0 else 0.0
+        point, reading = [], []
+        for *_, p in tqdm(_xy_stops(grid, int(cycles), "alternate"), disable=not progress, desc="true z",
+                          unit="pt"):
+            machine.move_to(pts[p] + up)
+            machine.move_to(pts[p], speed=feed_speed)
+            machine.wait_until_stopped()
+            point.append(p)
+            reading.append(world.indicator_compression())
+            machine.move_to(pts[p] + up)
+        m = dict(meta, measurement_time_s=float(world.time - t0), datum_reading=c0)
+        out["z"] = _aggregate("z", grid, np.asarray(point, dtype=int), np.asarray(reading) - c0, m)
+    return {d: out[d] for d in want}
+
+
+def direct_xy_maps(rig, grid: CircularGrid, *, cycles: int = 6, directions: str = "blocks", compensation=None,
+                   sigma: float = VISION_SIGMA, rng: np.random.Generator | None = None, extrapolate: bool = False,
+                   progress: bool = False, meta: dict | None = None):
+    """x-y error maps from the *direct* measurement model (not the image pipeline). Ground truth.
+
+    The simulated machine runs the x-y scan's path (home; at each stop move,
+    wait until stopped, and the two camera frames' time), so backlash,
+    repeatability and the measurement time are those of a real scan. The
+    reading at each stop is the laser spot's true board position plus
+    N(0, ``sigma``^2) per axis, turned into the image pipeline's result (square
+    fraction and colour) and processed by :func:`pkmcal.xyprocess.xy_error_maps`
+    (square unwrapping, rigid board datum, per-point mean and outlier rejection).
+
+    Parameters
+    ----------
+    rig : Rig
+        A simulated rig with a camera (the board and the laser offset are the camera's).
+    grid : CircularGrid
+    cycles, directions : as :func:`pkmcal.procedures.run_xy_scan` (the paper: 6, "blocks").
+    compensation : Compensation, optional
+        Active during the scan (the z compensation, as the paper runs x-y after z).
+    sigma : float
+        Localisation noise per axis [mm].
+    rng : numpy.random.Generator, optional
+        Noise source (default: seeded from the machine's seed).
+
+    Returns
+    -------
+    (ErrorMap x, ErrorMap y, RigidTransform board -> machine)
+        As :func:`pkmcal.calibration.load_xy_maps`; ``meta["measurement_time_s"]``
+        is the simulated scan time, ``meta["measurement"]`` ``"direct"``.
+    """
+    from ..xyprocess import RESULT_COLUMNS, xy_error_maps
+
+    world = _world(rig)
+    cam = rig.camera
+    if cam is None or not hasattr(cam, "true_spot_board"):
+        raise ValueError("direct_xy_maps needs the simulated camera of the rig (its board and laser)")
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"sigma must be a non-negative number of mm, got {sigma!r}")
+    rng = rng if rng is not None else np.random.default_rng(world.spec.seed + 7)
+    board = cam.board
+    sq = float(board.square)
+    frame_time = float(cam.spec.frame_time)
+    rows = []
+    pts = grid.points
+
+    def on_stop(c, d, k, p):
+        world.time += 2 * frame_time            # the laser and the LED image
+        uv = cam.true_spot_board() + (rng.normal(0.0, sigma, 2) if sigma > 0 else 0.0)
+        ij = np.floor(uv / sq).astype(int)
+        frac = uv - ij * sq
+        white = bool(board.is_white(ij[None, :])[0])
+        rows.append({"point": p, "cycle": c, "direction": d, "seq": k, "x": pts[p, 0], "y": pts[p, 1],
+                     "z": pts[p, 2], "frac_u": float(frac[0]), "frac_v": float(frac[1]), "square_white": white,
+                     "n_corners": 4, "reproj_rms_px": 0.0, "spot_peak": np.nan, "spot_saturated_px": 0,
+                     "detector": "direct", "locator": "direct", "flag": "", "reason": ""})
+
+    t = _run_xy_path(rig, compensation, grid, int(cycles), directions, extrapolate, progress, "direct x-y", on_stop)
+    results = pd.DataFrame(rows, columns=RESULT_COLUMNS)
+    m = {"measurement": "direct", "sigma": float(sigma), "measurement_time_s": float(t), "kind": "xy",
+         "cycles": int(cycles)}
+    m.update(meta or {})
+    return xy_error_maps(results, grid, square=sq, meta=m)
