@@ -120,7 +120,9 @@ class ErrorMap:
         missing = {"x", "y", "z", "deviation", "spread", "count", "rejected", "flags"} - set(df.columns)
         if missing:
             raise ValueError(f"{path}: not an error map, missing column(s) {sorted(missing)}")
-        flags = df["flags"].fillna("").astype(str).to_numpy(dtype=object)
+        # An all-empty flags column is read as floats (NaN): no flag.
+        raw = df["flags"].astype(object)
+        flags = raw.where(raw.notna(), "").astype(str).to_numpy(dtype=object)
         phys_cols = ["physical_x", "physical_y", "physical_z"]
         physical = df[phys_cols].to_numpy(float) if set(phys_cols) <= set(df.columns) else None
         return cls(head["direction"], df[["x", "y", "z"]].to_numpy(float), df["deviation"].to_numpy(float),
