@@ -18,7 +18,7 @@ from .procedures import ZScanSettings, run_z_scan, session_grid
 from .session import Session
 from .workspace import CircularGrid
 
-__all__ = ["load_z_map", "fit_map", "z_compensation", "region_of", "verify_z", "table2_rows", "fit_xy",
+__all__ = ["load_z_map", "fit_map", "z_compensation", "region_of", "verify_z", "table2_rows", "fit_xy", "load_verification",
            "xyz_compensation", "load_xy_maps", "verify_xy"]
 
 
@@ -209,6 +209,33 @@ def load_xy_maps(session_path, *, square: float = 10.0, board_scale=(1.0, 1.0), 
             "detector": detector, "locator": locator}
     return xy_error_maps(results, grid, square=square, board_scale=board_scale, exclude=exclude, meta=meta,
                          positions_path=positions_path)
+
+
+def load_verification(run_folder, scheme: str, *, intrinsics=None, square: float = 10.0,
+                      board_scale=(1.0, 1.0)) -> tuple[ErrorMap, ErrorMap, ErrorMap, object]:
+    """The verification maps of one scheme recorded in a run folder of notebook 06.
+
+    Notebook 06 writes one z session ``<scheme>`` and one x-y session ``xy_<scheme>`` per
+    scheme into its run folder; this reads them back without touching the machine.
+
+    Returns
+    -------
+    (z ErrorMap, x ErrorMap, y ErrorMap, RigidTransform of the x-y datum)
+
+    Raises
+    ------
+    FileNotFoundError
+        A session of the scheme is missing (the message names it).
+    """
+    folder = Path(run_folder)
+    zs, xs = folder / scheme, folder / f"xy_{scheme}"
+    for s in (zs, xs):
+        if not s.is_dir():
+            raise FileNotFoundError(f"{s} not found: {folder} must be a run folder of notebook 06 that verified the "
+                                    f"scheme {scheme!r} (sessions '{scheme}' and 'xy_{scheme}')")
+    ex, ey, datum = load_xy_maps(xs, intrinsics=intrinsics, square=square, board_scale=board_scale,
+                                 reprocess=False, progress=False)
+    return load_z_map(zs), ex, ey, datum
 
 
 def verify_xy(rig, compensation, grid: CircularGrid, session_path, *, cycles: int = 1, square: float = 10.0,

@@ -58,7 +58,6 @@ import math
 import re
 import tempfile
 import time
-import tomllib
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,6 +68,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from ._atomic import atomic_write
+from ._toml import read_toml
 from .evaluate import METRICS, error_metrics, make_scheme, resolve_scheme, scheme_kwargs
 from .workspace import CircularGrid
 
@@ -795,13 +795,7 @@ def load_study(path) -> Study:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"study file '{p}' not found")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as exc:
-        raise StudyError(f"{p}: not a text file ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(f"{p}: not valid TOML: {exc}") from None
-    return study_from_dict(data, source=str(p), base_dir=p.parent)
+    return study_from_dict(read_toml(p, StudyError), source=str(p), base_dir=p.parent)
 
 
 # =========================================================================== running a study

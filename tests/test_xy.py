@@ -313,3 +313,28 @@ def test_a_spot_lost_in_room_light_is_refused_not_misplaced():
         errs.append(np.minimum(d, 10.0 - d).max())
     assert refused > 10
     assert max(errs) < 1.0   # never a spot in the wrong place (square side 10 mm)
+
+
+def test_load_verification_reads_a_run_folder_of_notebook_06(tmp_path):
+    """calibration.load_verification: the sessions '<scheme>' and 'xy_<scheme>' of a notebook-06 run."""
+    import shutil
+    from pathlib import Path
+
+    from pkmcal.calibration import load_verification, load_xy_maps, load_z_map
+    from pkmcal.vision.intrinsics import Intrinsics
+
+    data = Path(__file__).resolve().parents[1] / "data"
+    run = tmp_path / "run"
+    shutil.copytree(data / "sample_z_session", run / "bilinear")
+    shutil.copytree(data / "sample_xy_session", run / "xy_bilinear")
+    intr = Intrinsics.load(data / "camera_intrinsics.json")
+    z, x, y, datum = load_verification(run, "bilinear", intrinsics=intr)
+    ez = load_z_map(data / "sample_z_session")
+    ex, ey, d2 = load_xy_maps(data / "sample_xy_session", intrinsics=intr, reprocess=False, progress=False)
+    np.testing.assert_array_equal(z.deviation, ez.deviation)
+    np.testing.assert_array_equal(x.deviation, ex.deviation)
+    np.testing.assert_array_equal(y.deviation, ey.deviation)
+    assert datum.scale == d2.scale
+    with pytest.raises(FileNotFoundError, match="xy_cubic.*run folder of notebook 06"):
+        shutil.copytree(data / "sample_z_session", run / "cubic")
+        load_verification(run, "cubic", intrinsics=intr)

@@ -59,6 +59,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
+from .._toml import read_toml
 from .base import DeviceError, Rig
 
 __all__ = ["RigConfig", "RigFileError", "HardwareRig", "load_rig_file", "is_rig_file", "RIG_SCHEMA",
@@ -278,13 +279,7 @@ def load_rig_file(path) -> RigConfig:
     p = Path(path)
     if not p.is_file():
         raise RigFileError(f"rig file '{p}' not found")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as exc:
-        raise RigFileError(f"{p}: not a text file ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise RigFileError(f"{p}: not valid TOML: {exc}") from None
-    return rig_config_from_dict(data, p)
+    return rig_config_from_dict(read_toml(p, RigFileError), p)
 
 
 def rig_config_from_dict(data: dict, path) -> RigConfig:

@@ -32,6 +32,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from .._toml import read_toml
 from ..kinematics import DeltaGeometry
 from ..workspace import PAPER_RADIUS
 from .errors import Bump, ErrorField, Wave
@@ -350,13 +351,7 @@ def load_machine_spec(path_or_name) -> MachineSpec:
     if not path.is_file():
         raise MachineSpecError(f"machine file '{path}' not found; give a TOML file or one of the presets: "
                                f"{', '.join(preset_names())}")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as exc:
-        raise MachineSpecError(f"{path}: not a text file ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise MachineSpecError(f"{path}: not valid TOML: {exc}") from None
-    return machine_spec_from_dict(data, source=str(path))
+    return machine_spec_from_dict(read_toml(path, MachineSpecError), source=str(path))
 
 
 def preset_names() -> list[str]:
