@@ -7,7 +7,7 @@ if the three machines' x-y scans and image processing fit in about 20 minutes on
 this computer (estimated from a short scan), else by the direct measurement
 model (true spot + vision noise; the machine really moves) -- the JSON says
 which. Every scheme and the oracle are verified on the 2.5 mm grid (8161
-points) with pkmcal.sim.truth.true_verification (true deviation, machine
+points) with pkmcal.studies.truth.true_verification (true deviation, machine
 moving), and in z also with the indicator procedure (verify_z). Target (issue
 6): on each machine and in each direction the best scheme's true mean abs error
 is at most 1.2 x the oracle's.
@@ -25,12 +25,12 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from pkmcal.calibration import load_xy_maps, table2_rows, verify_z  # noqa: E402
-from pkmcal.compare import MACHINE_SCHEMES, available_schemes  # noqa: E402
+from pkmcal.workflow.calibration import load_xy_maps, table2_rows, verify_z  # noqa: E402
+from pkmcal.studies.compare import MACHINE_SCHEMES, available_schemes  # noqa: E402
 from pkmcal.drivers import open_sim_rig  # noqa: E402
-from pkmcal.procedures import run_xy_scan  # noqa: E402
+from pkmcal.workflow.procedures import run_xy_scan  # noqa: E402
 from pkmcal.sim import OracleCompensation, load_machine_spec  # noqa: E402
-from pkmcal.study import build_compensation, calibrate_and_verify  # noqa: E402
+from pkmcal.studies.study import build_compensation, calibrate_and_verify  # noqa: E402
 from pkmcal.workspace import CircularGrid  # noqa: E402
 
 MACHINES = ("paper_like", "strong_bumps", "warped_frame")

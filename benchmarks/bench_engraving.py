@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from pkmcal.drivers import open_sim_rig
-from pkmcal.engraving import engrave_on_rig, engraving_fiducials, engraving_grid, process_scan
+from pkmcal.workflow.engraving import engrave_on_rig, engraving_fiducials, engraving_grid, process_scan
 from pkmcal.sim.engrave import BurnSpec, SheetSpec, burn_marks
 from pkmcal.sim.scanner import ScannerSpec, scan_reference, scan_sheet
 from pkmcal.vision.datum import fit_rigid

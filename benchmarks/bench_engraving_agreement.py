@@ -1,6 +1,6 @@
 """Engraving vs camera-laser verification after a full x-y + z calibration of paper_like; one JSON line.
 
-Protocol (the demo's "default", as pkmcal.demo builds it): z scan on a 10 mm
+Protocol (the demo's "default", as pkmcal.studies.demo builds it): z scan on a 10 mm
 grid, 2 cycles (alternate), bilinear z compensation active during the x-y
 scan on a 10 mm grid, 2 cycles; camera intrinsics from 15 simulated views;
 x-y processing; the eq. 11 compensation with the bilinear scheme; then both
@@ -27,11 +27,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pkmcal.calibration import load_xy_maps, load_z_map, verify_xy, xyz_compensation, z_compensation
+from pkmcal.workflow.calibration import load_xy_maps, load_z_map, verify_xy, xyz_compensation, z_compensation
 from pkmcal.drivers import open_sim_rig
-from pkmcal.engraving import engraving_grid, verify_by_engraving
+from pkmcal.workflow.engraving import engraving_grid, verify_by_engraving
 from pkmcal.errormap import deviation_stats
-from pkmcal.procedures import run_xy_scan, run_z_scan
+from pkmcal.workflow.procedures import run_xy_scan, run_z_scan
 from pkmcal.sim.camera import BoardSpec, camera_for_world
 from pkmcal.vision.intrinsics import calibrate_camera, render_calibration_views
 from pkmcal.workspace import CircularGrid

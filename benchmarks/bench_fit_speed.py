@@ -19,7 +19,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from pkmcal.evaluate import make_scheme, scheme_kwargs  # noqa: E402
+from pkmcal.studies.evaluate import make_scheme, scheme_kwargs  # noqa: E402
 from pkmcal.fitting import SCHEMES  # noqa: E402
 from pkmcal.sim import OracleCompensation, SimWorld  # noqa: E402
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid  # noqa: E402

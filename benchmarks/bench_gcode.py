@@ -34,7 +34,7 @@ import numpy as np
 from pkmcal.compensation import Compensation, Region
 from pkmcal.drivers import open_sim_rig
 from pkmcal.fitting import make_fitter
-from pkmcal.gcode import CompensateReport, compensate_lines, iter_moves
+from pkmcal.export.gcode import CompensateReport, compensate_lines, iter_moves
 from pkmcal.sim import OracleCompensation
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
 

@@ -3,7 +3,7 @@
 paper_like is calibrated on circular grids of 20, 15, 10, 7.5 and 5 mm (129 to
 2053 points), 6 cycles each (3 forward, 3 reverse): z by the simulated indicator
 procedure, x-y by the direct measurement model (the machine really moves; true
-spot + 0.003 mm vision noise instead of the images, see pkmcal.sim.truth).
+spot + 0.003 mm vision noise instead of the images, see pkmcal.studies.truth).
 Every scheme and the oracle are verified against the simulator's truth on the
 2.5 mm grid (8161 points). The reference is the paper's protocol: the cubic on
 the 5 mm grid. Target (issue 6): the smallest grid on which the best scheme
@@ -22,8 +22,8 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 
-from pkmcal.compare import MACHINE_SCHEMES, available_schemes  # noqa: E402
-from pkmcal.study import learning_curve  # noqa: E402
+from pkmcal.studies.compare import MACHINE_SCHEMES, available_schemes  # noqa: E402
+from pkmcal.studies.study import learning_curve  # noqa: E402
 
 SPACINGS = (20.0, 15.0, 10.0, 7.5, 5.0)
 

@@ -21,9 +21,9 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from pkmcal.compare import MAP_SCHEMES, available_schemes  # noqa: E402
-from pkmcal.evaluate import held_out_grid, leave_one_out, pooled  # noqa: E402
-from pkmcal.realmaps import list_real_maps, load_real_map  # noqa: E402
+from pkmcal.studies.compare import MAP_SCHEMES, available_schemes  # noqa: E402
+from pkmcal.studies.evaluate import held_out_grid, leave_one_out, pooled  # noqa: E402
+from pkmcal.studies.realmaps import list_real_maps, load_real_map  # noqa: E402
 
 LOO_MAX = 121
 FIRMWARE = ("mesh_rrf", "mesh_klipper")

@@ -18,10 +18,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pkmcal.calibration import (load_xy_maps, load_z_map, table2_rows, verify_xy, xyz_compensation,
-                                z_compensation)
+from pkmcal.workflow.calibration import (load_xy_maps, load_z_map, table2_rows, verify_xy, xyz_compensation,
+                                         z_compensation)
 from pkmcal.drivers import open_sim_rig
-from pkmcal.procedures import run_xy_scan, run_z_scan
+from pkmcal.workflow.procedures import run_xy_scan, run_z_scan
 from pkmcal.sim import OracleCompensation
 from pkmcal.vision.intrinsics import calibrate_camera, render_calibration_views
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid

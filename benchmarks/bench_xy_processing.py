@@ -16,10 +16,10 @@ import time
 from pathlib import Path
 
 from pkmcal.drivers import open_sim_rig
-from pkmcal.procedures import run_xy_scan
+from pkmcal.workflow.procedures import run_xy_scan
 from pkmcal.session import Session
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
-from pkmcal.xyprocess import process_pair, process_xy_session
+from pkmcal.workflow.xyprocess import process_pair, process_xy_session
 
 
 def main():

@@ -14,9 +14,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from pkmcal.calibration import load_z_map, table2_rows, verify_z, z_compensation
+from pkmcal.workflow.calibration import load_z_map, table2_rows, verify_z, z_compensation
 from pkmcal.drivers import open_sim_rig
-from pkmcal.procedures import run_z_scan
+from pkmcal.workflow.procedures import run_z_scan
 from pkmcal.sim import OracleCompensation
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
 

@@ -52,7 +52,7 @@ import matplotlib as mpl
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 
-from ._atomic import atomic_open
+from pkmcal.common.atomic import atomic_open
 
 __all__ = [
     "PAPER_SIZES",

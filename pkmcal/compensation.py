@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_write
-from .fitting import Fitter, fitter_from_dict
+from pkmcal.common.atomic import atomic_write
+from pkmcal.fitting import Fitter, fitter_from_dict
 
 __all__ = ["Region", "OutsideRegionError", "CompensationFileError", "Compensation",
            "FORMAT_NAME", "FORMAT_VERSION"]

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ._atomic import atomic_write
+from pkmcal.common.atomic import atomic_write
 
 __all__ = ["ErrorMap", "z_error_map", "deviation_stats", "table2_frame", "TABLE2_COLUMNS", "SETUPS",
            "default_setup"]

@@ -59,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_write, fsync_dir
+from pkmcal.common.atomic import atomic_write, fsync_dir
 
 try:
     import fcntl

@@ -8,7 +8,7 @@ on every run; only wall-clock columns (``t_wall``) and the timestamps in the
 
 ``sample_z_session/``
     z scan: 10 mm grid on the paper's 127.49 mm circle (509 points), 2 cycles
-    (forward, then reverse), default :class:`~pkmcal.procedures.ZScanSettings`.
+    (forward, then reverse), default :class:`~pkmcal.workflow.procedures.ZScanSettings`.
     Notebooks 05 and 06.
 ``camera_intrinsics.json``
     The simulated camera calibrated from 15 rendered views of a 9 x 6 (inner
@@ -47,12 +47,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pkmcal.calibration import load_z_map, z_compensation
+from pkmcal.workflow.calibration import load_z_map, z_compensation
 from pkmcal.drivers import open_sim_rig
-from pkmcal.procedures import ZScanSettings, run_xy_scan, run_z_scan
+from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan
 from pkmcal.vision.intrinsics import Intrinsics, calibrate_camera, render_calibration_views
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
-from pkmcal.xyprocess import load_xy_results, process_xy_session, xy_error_maps
+from pkmcal.workflow.xyprocess import load_xy_results, process_xy_session, xy_error_maps
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT / "data"

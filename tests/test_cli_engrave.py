@@ -1,6 +1,6 @@
 """``pkmcal engrave gcode`` and ``pkmcal engrave process``: the engraving verification for a real machine,
 exercised end to end on the simulator: the written G-code file runs on the simulated machine
-(pkmcal.gcode.run_gcode), the simulated scanner scans the sheet, the CLI processes the scan."""
+(pkmcal.export.gcode.run_gcode), the simulated scanner scans the sheet, the CLI processes the scan."""
 
 import json
 
@@ -13,7 +13,7 @@ from pkmcal.cli import main
 from pkmcal.compensation import Compensation, Region
 from pkmcal.drivers import open_sim_rig
 from pkmcal.fitting import PolynomialFitter
-from pkmcal.gcode import run_gcode
+from pkmcal.export.gcode import run_gcode
 from pkmcal.sim.engrave import SheetSpec, burn_marks
 from pkmcal.sim.scanner import ScannerSpec, scan_sheet
 

@@ -1,4 +1,4 @@
-"""``pkmcal compare`` (pkmcal.compare, pkmcal.cli_compare) and the comparison figures (pkmcal.plots_compare)."""
+"""``pkmcal compare`` (pkmcal.studies.compare, pkmcal.cli.compare) and the comparison figures (pkmcal.studies.plots)."""
 
 import numpy as np
 import pandas as pd
@@ -6,11 +6,11 @@ import pytest
 from matplotlib.figure import Figure
 
 from pkmcal.cli import main
-from pkmcal.compare import available_schemes, compare_maps, load_maps, run_compare
+from pkmcal.studies.compare import available_schemes, compare_maps, load_maps, run_compare
 from pkmcal.errormap import ErrorMap
-from pkmcal.evaluate import COLUMNS
-from pkmcal.plots_compare import figure_learning_curves, figure_residual_maps, plot_learning_curve, plot_scheme_bars
-from pkmcal.study import RESULT_COLUMNS
+from pkmcal.studies.evaluate import COLUMNS
+from pkmcal.studies.plots import figure_learning_curves, figure_residual_maps, plot_learning_curve, plot_scheme_bars
+from pkmcal.studies.study import RESULT_COLUMNS
 from pkmcal.workspace import CircularGrid
 
 TINY = """
@@ -108,7 +108,7 @@ def test_compare_maps_kfold_and_loo(tmp_path):
 
 
 def test_real_map_comparison(tmp_path):
-    realmaps = pytest.importorskip("pkmcal.realmaps")
+    realmaps = pytest.importorskip("pkmcal.studies.realmaps")
     try:
         names = realmaps.list_real_maps()
     except FileNotFoundError:
@@ -134,7 +134,7 @@ def test_real_map_comparison(tmp_path):
 
 def test_load_maps_session_folder(tmp_path):
     from pkmcal.drivers import open_sim_rig
-    from pkmcal.procedures import run_z_scan
+    from pkmcal.workflow.procedures import run_z_scan
 
     m = tmp_path / "tiny.toml"
     m.write_text(TINY)

@@ -1,4 +1,4 @@
-"""Tests of pkmcal.engraving: the engraving verification workflow (grid, G-code, rig, scan -> error maps)."""
+"""Tests of pkmcal.workflow.engraving: the engraving verification workflow (grid, G-code, rig, scan -> error maps)."""
 
 import re
 
@@ -7,9 +7,9 @@ import pytest
 
 from pkmcal.compensation import Compensation, OutsideRegionError, Region
 from pkmcal.drivers import open_sim_rig
-from pkmcal.engraving import (EngravingResult, ScanFileError, engrave_on_rig, engraving_error_maps,
-                              engraving_fiducials, engraving_gcode, engraving_grid, engraving_order, process_scan,
-                              read_scan, verify_by_engraving)
+from pkmcal.workflow.engraving import (EngravingResult, ScanFileError, engrave_on_rig, engraving_error_maps,
+                                       engraving_fiducials, engraving_gcode, engraving_grid, engraving_order, process_scan,
+                                       read_scan, verify_by_engraving)
 from pkmcal.fitting import PolynomialFitter
 from pkmcal.sim import OracleCompensation
 from pkmcal.sim.engrave import SheetSpec, burn_marks

@@ -1,12 +1,12 @@
-"""Cross-validation of fitting schemes (pkmcal.evaluate): metrics, splits, held-out grids, LOO."""
+"""Cross-validation of fitting schemes (pkmcal.studies.evaluate): metrics, splits, held-out grids, LOO."""
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from pkmcal.errormap import ErrorMap
-from pkmcal.evaluate import (COLUMNS, best_schemes, coarse_mask, error_metrics, evaluate_map, held_out_grid,
-                             kfold, kfold_splits, leave_one_out, map_lattice, pooled, resolve_scheme, scheme_kwargs)
+from pkmcal.studies.evaluate import (COLUMNS, best_schemes, coarse_mask, error_metrics, evaluate_map, held_out_grid,
+                                     kfold, kfold_splits, leave_one_out, map_lattice, pooled, resolve_scheme, scheme_kwargs)
 from pkmcal.kinematics import DeltaGeometry
 from pkmcal.workspace import CircularGrid
 

@@ -26,7 +26,7 @@ import pytest
 from pkmcal.drivers import DeviceError, EmulatedDigimatic, IndicatorError, open_rig
 from pkmcal.drivers.emulated import EmulatedFirmware
 from pkmcal.drivers.gcode import FirmwareError
-from pkmcal.procedures import ZScanSettings, run_xy_scan, run_z_scan, xy_plan, z_plan
+from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan, xy_plan, z_plan
 from pkmcal.session import Session
 from pkmcal.sim import SimWorld
 from pkmcal.sim.camera import camera_for_world
@@ -351,7 +351,7 @@ CHILD = textwrap.dedent("""
     from pathlib import Path
     from pkmcal.drivers import EmulatedDigimatic, open_rig
     from pkmcal.drivers.emulated import EmulatedFirmware
-    from pkmcal.procedures import ZScanSettings, run_z_scan
+    from pkmcal.workflow.procedures import ZScanSettings, run_z_scan
     from pkmcal.sim import SimWorld
     from pkmcal.workspace import PAPER_RADIUS, CircularGrid
 

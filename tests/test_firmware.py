@@ -1,4 +1,4 @@
-"""Firmware z maps (pkmcal.firmware, pkmcal.realmaps, ``pkmcal firmware``): formats, round trips, bad input."""
+"""Firmware z maps (pkmcal.export.firmware, pkmcal.studies.realmaps, ``pkmcal firmware``): formats, round trips, bad input."""
 
 import datetime as dt
 import json
@@ -6,13 +6,13 @@ import json
 import numpy as np
 import pytest
 
-from pkmcal import realmaps
+from pkmcal.studies import realmaps
 from pkmcal.cli import main
 from pkmcal.compensation import Compensation, Region
 from pkmcal.errormap import ErrorMap
-from pkmcal.firmware import (FirmwareMapError, fitter_from_mesh, klipper_profiles, load_firmware_map,
-                             read_firmware_mesh, read_klipper_mesh, read_rrf_heightmap, write_klipper_mesh,
-                             write_rrf_heightmap)
+from pkmcal.export.firmware import (FirmwareMapError, fitter_from_mesh, klipper_profiles, load_firmware_map,
+                                    read_firmware_mesh, read_klipper_mesh, read_rrf_heightmap, write_klipper_mesh,
+                                    write_rrf_heightmap)
 from pkmcal.fitting import KlipperMeshFitter, PolynomialFitter
 from pkmcal.workspace import CircularGrid
 

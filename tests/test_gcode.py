@@ -1,4 +1,4 @@
-"""Tests of pkmcal.gcode: parsing, compensated rewriting, bad input, run_gcode, the CLI."""
+"""Tests of pkmcal.export.gcode: parsing, compensated rewriting, bad input, run_gcode, the CLI."""
 
 import hashlib
 import os
@@ -13,16 +13,16 @@ from pkmcal.cli import main
 from pkmcal.compensation import Compensation, Region
 from pkmcal.drivers import open_sim_rig
 from pkmcal.fitting import PolynomialFitter
-from pkmcal.gcode import (
-    HEADER_TAG,
-    CompensateReport,
-    GcodeError,
-    GcodeState,
-    compensate_file,
-    compensate_lines,
-    iter_moves,
-    run_gcode,
-)
+from pkmcal.export.gcode import (
+                                 HEADER_TAG,
+                                 CompensateReport,
+                                 GcodeError,
+                                 GcodeState,
+                                 compensate_file,
+                                 compensate_lines,
+                                 iter_moves,
+                                 run_gcode,
+                                 )
 from pkmcal.sim import OracleCompensation
 from pkmcal.workspace import CircularGrid
 

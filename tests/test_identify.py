@@ -1,17 +1,17 @@
-"""Tests of pkmcal.identify: model-based identification of the delta geometry, and its compensation."""
+"""Tests of pkmcal.fitting.identify: model-based identification of the delta geometry, and its compensation."""
 
 import json
 
 import numpy as np
 import pytest
 
-from pkmcal.calibration import fit_map, region_of
+from pkmcal.workflow.calibration import fit_map, region_of
 from pkmcal.compensation import Compensation
 from pkmcal.errormap import ErrorMap
 from pkmcal.fitting import HybridFitter, ModelFitter, fitter_from_dict, make_fitter
-from pkmcal.identify import (GEOMETRY_NAMES, PRESETS, DeltaModel, Observation, geometry_vector,
-                             hybrid_compensation, identify_geometry, identify_observations, model_compensation,
-                             resolve_free)
+from pkmcal.fitting.identify import (GEOMETRY_NAMES, PRESETS, DeltaModel, Observation, geometry_vector,
+                                     hybrid_compensation, identify_geometry, identify_observations, model_compensation,
+                                     resolve_free)
 from pkmcal.kinematics import DeltaGeometry
 from pkmcal.sim import ErrorField, OracleCompensation, SimWorld, TableSpec, load_machine_spec
 from pkmcal.workspace import CircularGrid
@@ -338,7 +338,7 @@ def test_delta_model_inverts_itself():
 @pytest.mark.parametrize("scheme, kw", [("rbf", {}), ("clough_tocher", {}),
                                         ("gp", {"restarts": 1, "opt_points": 200})])
 def test_scattered_schemes_through_fit_xy(scheme, kw):
-    from pkmcal.calibration import fit_xy
+    from pkmcal.workflow.calibration import fit_xy
 
     maps, oracle = make_maps(PAPER, spacing=10.0, noise=(0.0, 0.005), seed=4)
     fx, fy = fit_xy(maps["x"], maps["y"], scheme, **kw)
@@ -350,7 +350,7 @@ def test_scattered_schemes_through_fit_xy(scheme, kw):
 
 def test_xyz_compensation_with_model_schemes_fits_each_direction():
     """calibration.xyz_compensation tells the model and hybrid fitters which direction they fit."""
-    from pkmcal.calibration import xyz_compensation
+    from pkmcal.workflow.calibration import xyz_compensation
 
     maps, oracle = make_maps(GEOMETRIC, spacing=10.0)
     with pytest.raises(ValueError, match="geometry="):

@@ -286,7 +286,7 @@ def test_mesh_fitter_in_a_saved_compensation(tmp_path, rng):
     n = grid.size
     emap = ErrorMap("z", grid.points, plane(grid.points), np.zeros(n), np.ones(n, int), np.zeros(n, int),
                     np.full(n, "", dtype=object), {"grid": grid.to_dict()})
-    from pkmcal.calibration import z_compensation
+    from pkmcal.workflow.calibration import z_compensation
     comp = z_compensation(emap, "mesh_klipper")
     comp.save(tmp_path / "c.json")
     back = Compensation.load(tmp_path / "c.json")
@@ -296,8 +296,8 @@ def test_mesh_fitter_in_a_saved_compensation(tmp_path, rng):
 
 
 def test_firmware_meshes_from_disk_evaluated_through_fitter_from_mesh_equal_their_nodes(tmp_path):
-    from pkmcal.firmware import fitter_from_mesh, read_firmware_mesh
-    from pkmcal.realmaps import list_real_maps, real_map_path
+    from pkmcal.export.firmware import fitter_from_mesh, read_firmware_mesh
+    from pkmcal.studies.realmaps import list_real_maps, real_map_path
 
     for name in list_real_maps():
         mesh = read_firmware_mesh(real_map_path(name))

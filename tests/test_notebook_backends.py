@@ -146,12 +146,12 @@ def test_the_guard_check_sees_an_unguarded_oracle():
 
 
 def test_the_inputs_are_chosen_by_the_library():
-    """input_for_rig comes from pkmcal.recordings (tested in test_recordings.py); no notebook keeps a copy."""
+    """input_for_rig comes from pkmcal.workflow.recordings (tested in test_recordings.py); no notebook keeps a copy."""
     for name in CHOOSES_INPUTS:
         sources = [code(c) for c in code_cells(load(name))]
         imports = [node for s in sources for node in ast.walk(ast.parse(s)) if isinstance(node, ast.ImportFrom)
-                   and node.module == "pkmcal.recordings" and any(a.name == "input_for_rig" for a in node.names)]
-        assert len(imports) == 1, f"{name}: `from pkmcal.recordings import input_for_rig` should appear once"
+                   and node.module == "pkmcal.workflow.recordings" and any(a.name == "input_for_rig" for a in node.names)]
+        assert len(imports) == 1, f"{name}: `from pkmcal.workflow.recordings import input_for_rig` should appear once"
         defined = {node.name for s in sources for node in ast.walk(ast.parse(s)) if isinstance(node, ast.FunctionDef)}
         assert not defined & {"recorded_on", "from_this_rig", "input_for_rig"}, f"{name} defines {defined}"
         assert sum(s.count("input_for_rig(") for s in sources) >= 2, f"{name} does not call input_for_rig"
@@ -285,7 +285,7 @@ def test_notebook_01_takes_its_photos_with_the_rigs_camera(work):
 
 
 def _z_session_on(rig, folder: Path):
-    from pkmcal.procedures import run_z_scan
+    from pkmcal.workflow.procedures import run_z_scan
     from pkmcal.workspace import CircularGrid
 
     return run_z_scan(rig, folder, CircularGrid(40.0, 20.0), cycles=1, progress=False)

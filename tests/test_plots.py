@@ -1,4 +1,4 @@
-"""Tests for pkmcal.plots (headless, Agg, no pyplot)."""
+"""Tests for pkmcal.export.plots (headless, Agg, no pyplot)."""
 
 from __future__ import annotations
 
@@ -11,18 +11,18 @@ import pytest
 from matplotlib.figure import Figure
 from PIL import Image
 
-from pkmcal import plots
-from pkmcal.plots import (
-    figure_6,
-    figure_7,
-    figure_deviation,
-    plot_deviation_map,
-    plot_deviation_surface,
-    plot_fitted_surface,
-    plot_histogram,
-    publication_style,
-    save_figure,
-)
+from pkmcal.export import plots
+from pkmcal.export.plots import (
+                                 figure_6,
+                                 figure_7,
+                                 figure_deviation,
+                                 plot_deviation_map,
+                                 plot_deviation_surface,
+                                 plot_fitted_surface,
+                                 plot_histogram,
+                                 publication_style,
+                                 save_figure,
+                                 )
 
 RADIUS = 127.49
 SPACING = 10.0

@@ -1,4 +1,4 @@
-"""Tests of pkmcal.procedures: the z scan, its records, resuming and its failures."""
+"""Tests of pkmcal.workflow.procedures: the z scan, its records, resuming and its failures."""
 
 import dataclasses
 import re
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from pkmcal.drivers import IndicatorError, Rig, open_rig
-from pkmcal.procedures import (Z_COLUMNS, IndicatorRangeError, ZScanSettings, datum_index, run_z_scan,
-                               session_grid, z_plan)
+from pkmcal.workflow.procedures import (Z_COLUMNS, IndicatorRangeError, ZScanSettings, datum_index, run_z_scan,
+                                        session_grid, z_plan)
 from pkmcal.session import Session, SessionExistsError, SessionMismatchError
 from pkmcal.sim import load_machine_spec
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
@@ -271,7 +271,7 @@ def test_z_plan_and_datum_index():
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory):
     """paper_like calibrated on a 10 mm grid, 2 cycles; verification grid 20 mm."""
-    from pkmcal.calibration import load_z_map, z_compensation
+    from pkmcal.workflow.calibration import load_z_map, z_compensation
 
     folder = tmp_path_factory.mktemp("calibration")
     rig = open_rig("sim")
@@ -296,7 +296,7 @@ def test_cubic_compensation_verified_far_below_before(calibrated):
     """Accuracy (measured with the indicator, no ground truth read): the cubic z compensation
     brings the verified mean abs deviation below 0.02 mm, from more than 0.3 mm without
     compensation (Table II, before / after)."""
-    from pkmcal.calibration import table2_rows, verify_z
+    from pkmcal.workflow.calibration import table2_rows, verify_z
 
     c = calibrated
     before = verify_z(c["rig"], None, c["verify"], c["folder"] / "v_none", settings=c["settings"],
@@ -314,7 +314,7 @@ def test_cubic_compensation_verified_far_below_before(calibrated):
 def test_oracle_verification_is_the_noise_floor(calibrated):
     """Ground truth (OracleCompensation over rig.world): the exact inverse leaves only noise,
     quantisation and backlash scatter: mean abs below 0.01 mm."""
-    from pkmcal.calibration import verify_z
+    from pkmcal.workflow.calibration import verify_z
     from pkmcal.sim import OracleCompensation
 
     c = calibrated
@@ -339,7 +339,7 @@ def test_resume_with_another_compensation_is_refused(calibrated, tmp_path):
 
 def test_grid_that_does_not_fit_the_workspace_is_refused_before_anything_is_written(tmp_path):
     from pkmcal.drivers import open_sim_rig
-    from pkmcal.procedures import run_z_scan
+    from pkmcal.workflow.procedures import run_z_scan
     from pkmcal.workspace import CircularGrid
 
     rig = open_sim_rig("paper_like")
@@ -356,7 +356,7 @@ def test_resume_with_a_refitted_compensation_of_the_same_scheme_is_refused(tmp_p
     from pkmcal.compensation import Compensation, Region
     from pkmcal.drivers import open_sim_rig
     from pkmcal.fitting import PolynomialFitter
-    from pkmcal.procedures import run_z_scan
+    from pkmcal.workflow.procedures import run_z_scan
     from pkmcal.workspace import CircularGrid
 
     xy = CircularGrid(PAPER_RADIUS, 20.0).points[:, :2]

@@ -1,4 +1,4 @@
-"""pkmcal.recordings: which recording of a real rig a notebook input stands for."""
+"""pkmcal.workflow.recordings: which recording of a real rig a notebook input stands for."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from pkmcal.recordings import input_for_rig, recorded_on
+from pkmcal.workflow.recordings import input_for_rig, recorded_on
 
 RIG = "bench-delta"
 Z = "02_z_measurement/*/z"

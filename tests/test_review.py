@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from pkmcal.calibration import load_xy_maps
+from pkmcal.workflow.calibration import load_xy_maps
 from pkmcal.drivers import open_sim_rig
-from pkmcal.procedures import run_xy_scan
-from pkmcal.review import REVIEW_FORMAT, ReviewFlags, draw_review, rectify, review_point, review_quality
+from pkmcal.workflow.procedures import run_xy_scan
+from pkmcal.workflow.review import REVIEW_FORMAT, ReviewFlags, draw_review, rectify, review_point, review_quality
 from pkmcal.session import Session
 from pkmcal.workspace import CircularGrid
-from pkmcal.xyprocess import load_xy_results, process_xy_session
+from pkmcal.workflow.xyprocess import load_xy_results, process_xy_session
 
 GRID = CircularGrid(15.0, 10.0)   # 9 points
 DARK_STOP = 3                      # 1-based stop whose LEDs stay off
@@ -187,7 +187,7 @@ def test_review_flags_persist_and_feed_the_map(session, dark_point, tmp_path):
 
 
 def test_browser_draws_switches_and_flags_without_a_frontend(session, dark_point, tmp_path):
-    from pkmcal.review import ReviewBrowser
+    from pkmcal.workflow.review import ReviewBrowser
 
     folder, intr = session
     flags = ReviewFlags(tmp_path / "review.json", session=folder)

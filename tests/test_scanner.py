@@ -6,7 +6,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from pkmcal.engraving import engraving_fiducials, engraving_grid
+from pkmcal.workflow.engraving import engraving_fiducials, engraving_grid
 from pkmcal.sim.engrave import BurnSpec, MarkSet, SheetSpec, burn_marks, mark_darkness, reference_marks
 from pkmcal.sim.scanner import ScannerSpec, reference_target, scan_reference, scan_sheet
 from pkmcal.vision.engraved import (EXPECTED_ROTATION, ScanError, ScannerCalibration, calibrate_scanner,

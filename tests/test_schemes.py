@@ -11,7 +11,7 @@ from pkmcal.fitting import (SCHEMES, CloughTocherFitter, GaussianProcessFitter, 
                             NotFittedError, RBFFitter, fitter_from_dict, make_fitter)
 from pkmcal.fitting.gp import farthest_point_subset
 from pkmcal.fitting.rbf import RBF_KERNELS, _GCV
-from pkmcal.identify import DeltaModel
+from pkmcal.fitting.identify import DeltaModel
 from pkmcal.kinematics import DeltaGeometry
 from pkmcal.workspace import CircularGrid
 

@@ -8,7 +8,7 @@ import pytest
 
 from pkmcal.drivers.base import IndicatorError, Rig
 from pkmcal.drivers.sim import SimIndicator, SimMachine, open_sim_rig
-from pkmcal.procedures import ZScanSettings, run_z_scan
+from pkmcal.workflow.procedures import ZScanSettings, run_z_scan
 from pkmcal.session import Session
 from pkmcal.sim import (EnvelopeError, IndicatorSpec, MachineSpec, MachineSpecError, MotionModel,
                         OracleCompensation, SimWorld, load_machine_spec, machine_spec_from_dict,

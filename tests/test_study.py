@@ -1,4 +1,4 @@
-"""Ground-truth verification (pkmcal.sim.truth), learning curves and studies (pkmcal.study)."""
+"""Ground-truth verification (pkmcal.studies.truth), learning curves and studies (pkmcal.studies.study)."""
 
 import re
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -9,11 +9,11 @@ import pytest
 
 from pkmcal.compensation import Compensation, Region
 from pkmcal.drivers import open_sim_rig
-from pkmcal.procedures import run_xy_scan
+from pkmcal.workflow.procedures import run_xy_scan
 from pkmcal.sim import load_machine_spec
-from pkmcal.sim.truth import direct_xy_maps, oracle_compensations, true_verification
-from pkmcal.study import (RESULT_COLUMNS, StudyError, calibrate_and_verify, learning_curve, load_results,
-                          load_study, run_study, session_needed, study_from_dict)
+from pkmcal.studies.truth import direct_xy_maps, oracle_compensations, true_verification
+from pkmcal.studies.study import (RESULT_COLUMNS, StudyError, calibrate_and_verify, learning_curve, load_results,
+                                  load_study, run_study, session_needed, study_from_dict)
 from pkmcal.workspace import CircularGrid
 
 TINY = """

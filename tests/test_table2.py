@@ -1,11 +1,11 @@
-"""Tests of pkmcal.table2: Table II in the paper's layout, beside the paper, as Markdown, LaTeX and CSV."""
+"""Tests of pkmcal.export.table2: Table II in the paper's layout, beside the paper, as Markdown, LaTeX and CSV."""
 
 import pandas as pd
 import pytest
 
 from pkmcal.errormap import table2_frame
-from pkmcal.table2 import (PAPER_TABLE2_FULL, ROW_TITLES, SETUP_TITLES, after_scheme, comparison_layout,
-                           paper_layout, to_latex, to_markdown, write_table2)
+from pkmcal.export.table2 import (PAPER_TABLE2_FULL, ROW_TITLES, SETUP_TITLES, after_scheme, comparison_layout,
+                                  paper_layout, to_latex, to_markdown, write_table2)
 
 
 @pytest.fixture

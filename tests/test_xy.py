@@ -7,12 +7,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pkmcal.calibration import fit_xy, load_xy_maps, xyz_compensation
+from pkmcal.workflow.calibration import fit_xy, load_xy_maps, xyz_compensation
 from pkmcal.drivers import DeviceError, open_sim_rig
-from pkmcal.procedures import XY_COLUMNS, run_xy_scan, take_image_pair
+from pkmcal.workflow.procedures import XY_COLUMNS, run_xy_scan, take_image_pair
 from pkmcal.session import Session, SessionMismatchError
 from pkmcal.workspace import CircularGrid
-from pkmcal.xyprocess import load_xy_results, process_xy_session, xy_error_maps
+from pkmcal.workflow.xyprocess import load_xy_results, process_xy_session, xy_error_maps
 
 GRID = CircularGrid(40.0, 15.0)  # 1.5 squares: the spot lands on white and on black squares
 
@@ -263,7 +263,7 @@ def test_xy_scan_killed_with_sigkill_resumes_without_gaps_or_duplicates(tmp_path
     folder = tmp_path / "s"
     script = (
         "from pkmcal.drivers import open_sim_rig\n"
-        "from pkmcal.procedures import run_xy_scan\n"
+        "from pkmcal.workflow.procedures import run_xy_scan\n"
         "from pkmcal.workspace import CircularGrid\n"
         f"run_xy_scan(open_sim_rig('paper_like'), {str(folder)!r}, CircularGrid(40.0, 15.0), cycles=2,\n"
         "            directions='alternate', progress=False)\n")
@@ -320,7 +320,7 @@ def test_load_verification_reads_a_run_folder_of_notebook_06(tmp_path):
     import shutil
     from pathlib import Path
 
-    from pkmcal.calibration import load_verification, load_xy_maps, load_z_map
+    from pkmcal.workflow.calibration import load_verification, load_xy_maps, load_z_map
     from pkmcal.vision.intrinsics import Intrinsics
 
     data = Path(__file__).resolve().parents[1] / "data"

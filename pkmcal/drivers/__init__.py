@@ -10,16 +10,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .base import (Camera, Clock, CompensatedMachine, DeviceError, Indicator, IndicatorError, Machine, Rig,
-                   WallClock)
-from .camera import OpenCVCamera, Picamera2Camera, list_cameras, list_serial_ports
-from .digimatic import DigimaticIndicator, EmulatedDigimatic
-from .emulated import EmulatedFirmware, FakeMoonraker
-from .gcode import FirmwareError, GcodeController
-from .moonraker import MoonrakerController
-from .rig import HardwareRig, RigConfig, RigFileError, is_rig_file, load_rig_file
-from .safety import CorrectionError, Envelope, EnvelopeError, SafeCompensatedMachine, check_compensation
-from .sim import SimClock, SimIndicator, SimMachine, open_sim_rig
+from pkmcal.drivers.base import (Camera, Clock, CompensatedMachine, DeviceError, Indicator, IndicatorError, Machine, Rig,
+                                 WallClock)
+from pkmcal.drivers.camera import OpenCVCamera, Picamera2Camera, list_cameras, list_serial_ports
+from pkmcal.drivers.digimatic import DigimaticIndicator, EmulatedDigimatic
+from pkmcal.drivers.emulated import EmulatedFirmware, FakeMoonraker
+from pkmcal.drivers.gcode import FirmwareError, GcodeController
+from pkmcal.drivers.moonraker import MoonrakerController
+from pkmcal.drivers.rig import HardwareRig, RigConfig, RigFileError, is_rig_file, load_rig_file
+from pkmcal.drivers.safety import CorrectionError, Envelope, EnvelopeError, SafeCompensatedMachine, check_compensation
+from pkmcal.drivers.sim import SimClock, SimIndicator, SimMachine, open_sim_rig
 
 
 def open_rig(spec="sim", *, seed: int | None = None, transports: dict | None = None) -> Rig:
@@ -52,7 +52,7 @@ def open_rig(spec="sim", *, seed: int | None = None, transports: dict | None = N
     DeviceError
         A device of a real rig cannot be opened.
     """
-    from ..sim.spec import MachineSpec, preset_names
+    from pkmcal.sim.spec import MachineSpec, preset_names
 
     if isinstance(spec, RigConfig):
         return spec.open(seed=seed, transports=transports)

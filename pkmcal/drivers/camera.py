@@ -27,7 +27,7 @@ import sys
 
 import numpy as np
 
-from .base import DeviceError
+from pkmcal.drivers.base import DeviceError
 
 __all__ = ["OpenCVCamera", "Picamera2Camera", "list_cameras", "list_serial_ports", "MANUAL_EXPOSURE",
            "backend_id"]

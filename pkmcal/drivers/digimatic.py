@@ -35,7 +35,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
-from .base import IndicatorError
+from pkmcal.drivers.base import IndicatorError
 
 __all__ = ["DigimaticIndicator", "EmulatedDigimatic", "DIGIMATIC_FAULTS", "DEFAULT_REPLY_PATTERN",
            "open_serial"]
@@ -65,7 +65,7 @@ def open_serial(url_or_port: str, *, baudrate: int, timeout: float, what: str):
     """
     import serial
 
-    from .base import DeviceError
+    from pkmcal.drivers.base import DeviceError
 
     try:
         return serial.serial_for_url(str(url_or_port), baudrate=int(baudrate), bytesize=serial.EIGHTBITS,

@@ -40,7 +40,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from .gcode import _PLACEHOLDERS, checksum, get_dialect, parse_outputs, template_regex
+from pkmcal.drivers.gcode import _PLACEHOLDERS, checksum, get_dialect, parse_outputs, template_regex
 
 __all__ = ["EmulatedFirmware", "Faults", "FakeMoonraker"]
 
@@ -453,7 +453,7 @@ class EmulatedFirmware:
         speed = self.feedrate / 60.0 if self.feedrate else None
         machine = target - self._offset
         if self.world is not None:
-            from ..sim.world import EnvelopeError as SimEnvelopeError
+            from pkmcal.sim.world import EnvelopeError as SimEnvelopeError
 
             try:
                 duration = self.world.move(machine, speed)

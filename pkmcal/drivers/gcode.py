@@ -43,8 +43,8 @@ from functools import reduce
 
 import numpy as np
 
-from .base import DeviceError
-from .safety import Envelope
+from pkmcal.drivers.base import DeviceError
+from pkmcal.drivers.safety import Envelope
 
 __all__ = ["GcodeController", "FirmwareError", "Dialect", "DIALECTS", "get_dialect", "OutputSpec",
            "parse_outputs", "output_command", "template_regex", "checksum", "numbered_line", "parse_position",

@@ -25,9 +25,9 @@ from http.client import HTTPException
 
 import numpy as np
 
-from .base import DeviceError
-from .gcode import _HALT_RE, FirmwareError, _GcodeMachine
-from .safety import Envelope
+from pkmcal.drivers.base import DeviceError
+from pkmcal.drivers.gcode import _HALT_RE, FirmwareError, _GcodeMachine
+from pkmcal.drivers.safety import Envelope
 
 __all__ = ["MoonrakerTransport", "MoonrakerController"]
 

@@ -59,8 +59,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
-from .._toml import read_toml
-from .base import DeviceError, Rig
+from pkmcal.common.tomlfile import read_toml
+from pkmcal.drivers.base import DeviceError, Rig
 
 __all__ = ["RigConfig", "RigFileError", "HardwareRig", "load_rig_file", "is_rig_file", "RIG_SCHEMA",
            "MACHINE_DRIVERS"]
@@ -313,7 +313,7 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
             raise RigFileError(f"{src}: section [{extra[0]}] is for real rigs (backend = \"real\"); a simulated "
                                "rig takes only [rig] with machine_spec and seed")
         spec = rig.get("machine_spec", "paper_like")
-        from ..sim.spec import preset_names
+        from pkmcal.sim.spec import preset_names
 
         if spec not in preset_names() and not Path(spec).is_absolute():
             spec = str(p.parent / spec)
@@ -358,7 +358,7 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
                                f"number or a table, got {value!r}")
     if "outputs" in m:
         try:
-            from .gcode import parse_outputs
+            from pkmcal.drivers.gcode import parse_outputs
         except ImportError:  # pragma: no cover - the G-code driver is part of the package
             parse_outputs = None
         if parse_outputs is not None:
@@ -406,7 +406,7 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
                 raise RigFileError(f"{src}: section [camera]: field 'auto_off': unknown automatic {a!r}; use "
                                    "\"exposure\", \"white_balance\", \"focus\"")
         if "backend" in cam:
-            from .camera import backend_id
+            from pkmcal.drivers.camera import backend_id
 
             try:
                 backend_id(cam["backend"])
@@ -450,7 +450,7 @@ class HardwareRig(Rig):
 
 
 def _open_sim(cfg: RigConfig, seed) -> Rig:
-    from .sim import open_sim_rig
+    from pkmcal.drivers.sim import open_sim_rig
 
     seed = cfg.seed if seed is None else seed
     rig = open_sim_rig(cfg.machine_spec, seed=seed)
@@ -470,7 +470,7 @@ def _describe(dev, fallback: dict) -> dict:
 
 
 def _open_real(cfg: RigConfig, transports: dict) -> HardwareRig:
-    from .safety import Envelope
+    from pkmcal.drivers.safety import Envelope
 
     unknown = [k for k in transports if k not in ("machine", "indicator", "camera")]
     if unknown:
@@ -529,13 +529,13 @@ def _open_machine(m: dict, env, transport):
     if "outputs" in m:
         kw["outputs"] = dict(m["outputs"])
     if m["driver"] == "moonraker":
-        from .moonraker import MoonrakerController
+        from pkmcal.drivers.moonraker import MoonrakerController
 
         if "api_key" in m:
             kw["api_key"] = m["api_key"]
         # a string overrides the URL; an object is an open MoonrakerTransport
         return MoonrakerController(m["url"] if transport is None else transport, envelope=env, **kw)
-    from .gcode import GcodeController
+    from pkmcal.drivers.gcode import GcodeController
 
     for k in ("line_numbers", "max_resends", "boot_wait"):
         if k in m:
@@ -548,7 +548,7 @@ def _open_machine(m: dict, env, transport):
 
 
 def _open_indicator(ind: dict, transport):
-    from .digimatic import DigimaticIndicator
+    from pkmcal.drivers.digimatic import DigimaticIndicator
 
     kw = {k: ind[k] for k in ("reply_pattern", "unit", "sign", "timeout", "retries", "travel", "resolution",
                               "check_decimals") if k in ind}
@@ -565,7 +565,7 @@ def _unescape(text: str) -> str:
 
 
 def _open_camera(cam: dict | None, transport):
-    from .base import Camera
+    from pkmcal.drivers.base import Camera
 
     if transport is not None and not isinstance(transport, str) and isinstance(transport, Camera) \
             and not hasattr(transport, "isOpened"):
@@ -573,14 +573,14 @@ def _open_camera(cam: dict | None, transport):
     if cam is None:
         raise ValueError("a camera transport was given but the file has no [camera]")
     if cam["driver"] == "picamera2":
-        from .camera import Picamera2Camera
+        from pkmcal.drivers.camera import Picamera2Camera
 
         kw = {k: cam[k] for k in ("exposure_us", "gain", "lens_position", "camera_num", "flush") if k in cam}
         if "colour_gains" in cam:
             kw["colour_gains"] = tuple(cam["colour_gains"])
         return Picamera2Camera(width=cam["width"], height=cam["height"],
                                camera=None if isinstance(transport, str) else transport, **kw)
-    from .camera import OpenCVCamera
+    from pkmcal.drivers.camera import OpenCVCamera
 
     kw = {k: cam[k] for k in ("width", "height", "backend", "exposure", "gain", "focus", "white_balance",
                               "manual_exposure", "flush", "tolerance") if k in cam}

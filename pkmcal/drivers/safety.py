@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import CompensatedMachine, DeviceError
+from pkmcal.drivers.base import CompensatedMachine, DeviceError
 
 __all__ = ["Envelope", "EnvelopeError", "CorrectionError", "SafeCompensatedMachine", "check_compensation",
            "correction_size"]

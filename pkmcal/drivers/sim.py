@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sim.camera import camera_for_world
-from ..sim.spec import MachineSpec
-from ..sim.world import SimWorld
-from .base import IndicatorError, Rig
+from pkmcal.sim.camera import camera_for_world
+from pkmcal.sim.spec import MachineSpec
+from pkmcal.sim.world import SimWorld
+from pkmcal.drivers.base import IndicatorError, Rig
 
 __all__ = ["SimMachine", "SimIndicator", "SimClock", "open_sim_rig"]
 

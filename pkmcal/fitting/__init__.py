@@ -12,7 +12,7 @@ Scattered-data, Gaussian-process and model-based schemes:
 - ``"rbf"``: :class:`RBFFitter` (radial basis functions, smoothing by GCV);
 - ``"clough_tocher"``: :class:`CloughTocherFitter` (C1 cubic on a triangulation);
 - ``"gp"``: :class:`GaussianProcessFitter` (kriging, with a predictive std);
-- ``"model"``: :class:`ModelFitter` (the identified delta geometry, :mod:`pkmcal.identify`);
+- ``"model"``: :class:`ModelFitter` (the identified delta geometry, :mod:`pkmcal.fitting.identify`);
 - ``"hybrid"``: :class:`HybridFitter` (model plus a modeless scheme on its residual).
 """
 
@@ -21,9 +21,9 @@ from __future__ import annotations
 import re
 from typing import Callable
 
-from .base import Fitter, NotFittedError
-from .grid import BicubicGridFitter, BilinearGridFitter
-from .polynomial import PolynomialFitter, monomial_exponents
+from pkmcal.fitting.base import Fitter, NotFittedError
+from pkmcal.fitting.grid import BicubicGridFitter, BilinearGridFitter
+from pkmcal.fitting.polynomial import PolynomialFitter, monomial_exponents
 
 __all__ = ["Fitter", "NotFittedError", "PolynomialFitter", "BilinearGridFitter", "BicubicGridFitter",
            "make_fitter", "fitter_from_dict", "SCHEMES", "monomial_exponents"]
@@ -51,7 +51,7 @@ _FROM_DICT: dict[str, Callable[[dict], Fitter]] = {
 }
 
 # --- firmware-style meshes (mesh.py) ---
-from .mesh import KlipperMeshFitter, RRFMeshFitter  # noqa: E402
+from pkmcal.fitting.mesh import KlipperMeshFitter, RRFMeshFitter  # noqa: E402
 
 SCHEMES["mesh_rrf"] = RRFMeshFitter
 SCHEMES["mesh_klipper"] = KlipperMeshFitter
@@ -60,10 +60,10 @@ _FROM_DICT["mesh_klipper"] = KlipperMeshFitter.from_dict
 __all__ += ["RRFMeshFitter", "KlipperMeshFitter"]
 
 # --- scattered-data, Gaussian-process and model-based schemes ---
-from .gp import GaussianProcessFitter  # noqa: E402
-from .model import HybridFitter, ModelFitter  # noqa: E402
-from .rbf import RBFFitter  # noqa: E402
-from .scattered import CloughTocherFitter  # noqa: E402
+from pkmcal.fitting.gp import GaussianProcessFitter  # noqa: E402
+from pkmcal.fitting.model import HybridFitter, ModelFitter  # noqa: E402
+from pkmcal.fitting.rbf import RBFFitter  # noqa: E402
+from pkmcal.fitting.scattered import CloughTocherFitter  # noqa: E402
 
 SCHEMES["rbf"] = RBFFitter
 SCHEMES["clough_tocher"] = CloughTocherFitter

@@ -28,7 +28,7 @@ from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
-from .base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
 
 __all__ = ["GaussianProcessFitter", "GP_KERNELS", "farthest_point_subset"]
 

@@ -24,7 +24,7 @@ import numpy as np
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
-from .base import Fitter, _format_points, as_points, check_fit_inputs, require_field
+from pkmcal.fitting.base import Fitter, _format_points, as_points, check_fit_inputs, require_field
 
 __all__ = ["BilinearGridFitter", "BicubicGridFitter"]
 

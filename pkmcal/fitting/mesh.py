@@ -3,7 +3,7 @@
 A printer firmware corrects z with a *mesh*: a rectangular array of node
 values z_ij [mm] that it adds to every commanded z, interpolated at the
 commanded x-y. The two fitters here reproduce that interpolation, so a
-firmware's own map (read with :mod:`pkmcal.firmware`) can be evaluated as a
+firmware's own map (read with :mod:`pkmcal.export.firmware`) can be evaluated as a
 compensation, and so the error of "what the firmware would make of our
 measurements" can be compared with the other schemes on the same data. Both
 follow the :class:`~pkmcal.fitting.Fitter` interface.
@@ -66,8 +66,8 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .base import Fitter, as_points, check_fit_inputs, json_float, require_field
-from .grid import _infer_spacing
+from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.grid import _infer_spacing
 
 __all__ = ["RRFMeshFitter", "KlipperMeshFitter", "klipper_upsample_matrix", "klipper_algorithm"]
 

@@ -1,13 +1,13 @@
 """Model-based fitters: the identified delta geometry as a deviation map, alone or with a residual scheme.
 
 :class:`ModelFitter` (scheme "model") explains one direction's deviations by the
-kinematic model of :mod:`pkmcal.identify`: fitting identifies the machine's
+kinematic model of :mod:`pkmcal.fitting.identify`: fitting identifies the machine's
 geometry from those data (or takes a joint identification from all maps), and
 predicting evaluates the identified model's exact inverse. :class:`HybridFitter`
 (scheme "hybrid") fits the model first and a modeless scheme to what the model
 leaves (the non-geometric errors), and predicts their sum.
 
-What the points mean follows the callers in :mod:`pkmcal.calibration`:
+What the points mean follows the callers in :mod:`pkmcal.workflow.calibration`:
 
 - direction "z": commanded x-y (``fit_map`` fits the z map there, and eq. 11
   evaluates Δz at the compensated x-y);
@@ -32,10 +32,10 @@ import json
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..identify import (DeltaModel, IdentificationResult, Observation, _geometry_from_dict, _parameter_basis,
-                        _datum_names, identify_observations, resolve_free)
-from ..kinematics import DeltaGeometry
-from .base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.identify import (DeltaModel, IdentificationResult, Observation, _geometry_from_dict, _parameter_basis,
+                                     _datum_names, identify_observations, resolve_free)
+from pkmcal.kinematics import DeltaGeometry
+from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
 
 __all__ = ["ModelFitter", "HybridFitter"]
 
@@ -69,10 +69,10 @@ class ModelFitter(Fitter):
         Working height [mm]: the commanded height of the measured plane, and
         the height the predictions compensate for.
     free : str or iterable of str
-        Free parameter families or a preset (see :data:`pkmcal.identify.PRESETS`).
+        Free parameter families or a preset (see :data:`pkmcal.fitting.identify.PRESETS`).
     identified : IdentificationResult, DeltaModel, DeltaGeometry or None
         A geometry identified jointly from several maps
-        (:func:`pkmcal.identify.identify_geometry`); then the fitter is ready at
+        (:func:`pkmcal.fitting.identify.identify_geometry`); then the fitter is ready at
         once and :meth:`fit` only records how well the model matches the data.
         A bare DeltaGeometry is taken with a zero datum.
     exact_inverse : bool or None
@@ -91,7 +91,7 @@ class ModelFitter(Fitter):
         For x and y: whether the x-y map was scanned with the z compensation
         active (the tool at height ``z``, the paper's protocol) or without.
     loss, f_scale, null_tol, std_tol
-        Passed to the identification (see :func:`pkmcal.identify.identify_geometry`).
+        Passed to the identification (see :func:`pkmcal.fitting.identify.identify_geometry`).
 
     Attributes
     ----------
@@ -342,7 +342,7 @@ class HybridFitter(Fitter):
 
     def __init__(self, geometry=None, direction: str = "z", z: float = 0.0, residual: str = "bicubic",
                  free="full", identified=None, residual_options: dict | None = None, **model_options):
-        from . import SCHEMES
+        from pkmcal.fitting import SCHEMES
 
         if not isinstance(residual, str) or residual not in SCHEMES:
             raise ValueError(f"unknown residual scheme {residual!r}; known schemes: {', '.join(sorted(SCHEMES))}")
@@ -364,7 +364,7 @@ class HybridFitter(Fitter):
         return self.model.direction
 
     def _make_residual(self) -> Fitter:
-        from . import make_fitter
+        from pkmcal.fitting import make_fitter
         return make_fitter(self.residual, **self.residual_options)
 
     @property
@@ -394,7 +394,7 @@ class HybridFitter(Fitter):
         resid = vals - self.model.measured(pts)
         fitter = self._make_residual()
         resampled = False
-        from .grid import _GridFitter
+        from pkmcal.fitting.grid import _GridFitter
         if isinstance(fitter, _GridFitter) and not _on_lattice(fitter, pts):
             pts_r, resid_r = _resample_to_lattice(fitter, pts, resid)
             fitter.fit(pts_r, resid_r)
@@ -429,7 +429,7 @@ class HybridFitter(Fitter):
 
     @classmethod
     def from_dict(cls, d: dict) -> "HybridFitter":
-        from . import fitter_from_dict
+        from pkmcal.fitting import fitter_from_dict
 
         where = "hybrid fitter"
         scheme = require_field(d, "scheme", where)
@@ -453,7 +453,7 @@ class HybridFitter(Fitter):
 
 
 def _on_lattice(fitter, pts: np.ndarray) -> bool:
-    from .grid import _LATTICE_TOL, _infer_spacing
+    from pkmcal.fitting.grid import _LATTICE_TOL, _infer_spacing
 
     try:
         spacing = fitter.spacing if fitter.spacing is not None else _infer_spacing(pts)
@@ -465,7 +465,7 @@ def _on_lattice(fitter, pts: np.ndarray) -> bool:
 
 def _resample_to_lattice(fitter, pts: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lattice nodes inside the points' convex hull and the Clough-Tocher residual there."""
-    from .scattered import CloughTocherFitter
+    from pkmcal.fitting.scattered import CloughTocherFitter
 
     if fitter.spacing is not None:
         h = fitter.spacing

@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 
-from .base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
 
 __all__ = ["PolynomialFitter", "monomial_exponents"]
 

@@ -57,7 +57,7 @@ from scipy.linalg import blas, eigvalsh_tridiagonal, lapack, solve_banded, solve
 from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
-from .base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
 
 __all__ = ["RBFFitter", "RBF_KERNELS"]
 

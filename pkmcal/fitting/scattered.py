@@ -15,7 +15,7 @@ import numpy as np
 from scipy.interpolate import CloughTocher2DInterpolator
 from scipy.spatial import QhullError, cKDTree
 
-from .base import Fitter, as_points, check_fit_inputs, require_field
+from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, require_field
 
 __all__ = ["CloughTocherFitter"]
 

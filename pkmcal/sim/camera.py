@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..vision.intrinsics import UNDISTORT_CRITERIA, Intrinsics
+from pkmcal.vision.intrinsics import UNDISTORT_CRITERIA, Intrinsics
 
 __all__ = ["BoardSpec", "CameraSpec", "LightSpec", "CameraPose", "SimCamera", "camera_for_world",
            "render_board_view", "calibration_view_poses"]
@@ -721,7 +721,7 @@ class SimCamera:
         DeviceError
             While ``fail_next`` > 0 (the camera returned no frame).
         """
-        from ..drivers.base import DeviceError
+        from pkmcal.drivers.base import DeviceError
 
         self.world.time += self.spec.frame_time
         if self.fail_next > 0:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .world import SimWorld
+from pkmcal.sim.world import SimWorld
 
 __all__ = ["OracleCompensation"]
 

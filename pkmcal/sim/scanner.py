@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .engrave import MarkSet, SheetSpec, mark_darkness, reference_marks
+from pkmcal.sim.engrave import MarkSet, SheetSpec, mark_darkness, reference_marks
 
 __all__ = ["ScannerSpec", "ScanTruth", "scan_sheet", "reference_target", "scan_reference", "DUST_NONE"]
 

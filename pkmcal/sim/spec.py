@@ -32,10 +32,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .._toml import read_toml
-from ..kinematics import DeltaGeometry
-from ..workspace import PAPER_RADIUS
-from .errors import Bump, ErrorField, Wave
+from pkmcal.common.tomlfile import read_toml
+from pkmcal.kinematics import DeltaGeometry
+from pkmcal.workspace import PAPER_RADIUS
+from pkmcal.sim.errors import Bump, ErrorField, Wave
 
 __all__ = [
     "MachineSpec", "MachineSpecError", "MotionModel", "TableSpec", "IndicatorSpec",
@@ -319,7 +319,7 @@ def machine_spec_from_dict(data: dict, source: str = "<dict>") -> MachineSpec:
 def _check_reachable(spec: MachineSpec, source: str):
     import numpy as np
 
-    from ..kinematics import UnreachableError
+    from pkmcal.kinematics import UnreachableError
 
     a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
     ring = np.column_stack([spec.workspace_radius * np.cos(a), spec.workspace_radius * np.sin(a), np.zeros_like(a)])

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..kinematics import UnreachableError
-from .spec import MachineSpec, load_machine_spec
+from pkmcal.kinematics import UnreachableError
+from pkmcal.sim.spec import MachineSpec, load_machine_spec
 
 __all__ = ["SimWorld", "EnvelopeError"]
 

@@ -19,7 +19,7 @@ Frames
 
 Orientation marks: three marks at cell centres of the grid near its (-x, -y)
 corner form an L whose arms are 2 and 1 cells long (see
-:func:`pkmcal.engraving.engraving_fiducials`). A scalene L tells a quarter
+:func:`pkmcal.workflow.engraving.engraving_fiducials`). A scalene L tells a quarter
 turn, an upside-down scan and a mirrored one apart; in an upright scan it is
 near the top-left corner of the image.
 """
@@ -36,8 +36,8 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from .._atomic import atomic_write
-from .datum import RigidTransform, fit_rigid
+from pkmcal.common.atomic import atomic_write
+from pkmcal.vision.datum import RigidTransform, fit_rigid
 
 __all__ = ["MM_PER_INCH", "EXPECTED_ROTATION", "ScanError", "ScanOrientationError", "ScanMismatchError",
            "ScanDpiError", "MarkDetection", "detect_marks", "MarkMatch", "match_marks", "RegistrationReport",
@@ -819,7 +819,7 @@ def match_marks(detected, nominal, fiducials=None, *, rotate: int = 0, scanner_c
     nominal : (N, 2) array_like
         The grid points the tool-path aimed at, machine frame [mm].
     fiducials : (3, 2) array_like, optional
-        The orientation marks [mm]; default :func:`pkmcal.engraving.engraving_fiducials` of ``nominal``.
+        The orientation marks [mm]; default :func:`pkmcal.workflow.engraving.engraving_fiducials` of ``nominal``.
     rotate : {0, 90, 180, 270}
         Accept a scan turned by this much (counter-clockwise, as seen in the
         image) from the expected placement, e.g. 180 for an upside-down one.
@@ -865,7 +865,7 @@ def match_marks(detected, nominal, fiducials=None, *, rotate: int = 0, scanner_c
         spacing = float(np.median(cKDTree(nom).query(nom, k=2)[0][:, 1]))
     s = float(spacing)
     if fiducials is None:
-        from ..engraving import engraving_fiducials
+        from pkmcal.workflow.engraving import engraving_fiducials
 
         fiducials = engraving_fiducials(nom, s)
     fid = np.asarray(fiducials, dtype=float).reshape(-1, 2)
@@ -897,7 +897,7 @@ def match_marks(detected, nominal, fiducials=None, *, rotate: int = 0, scanner_c
         raise ScanOrientationError(
             "the 3 orientation marks (an L of marks in the middle of grid cells near the grid's (-x, -y) corner, "
             "at the top-left of an upright scan) were not found: scan the whole sheet, engraved with the G-code of "
-            "pkmcal.engraving (which adds them), or pass fiducials= with the marks your tool-path made; marks "
+            "pkmcal.workflow.engraving (which adds them), or pass fiducials= with the marks your tool-path made; marks "
             "larger than the detection's mark_size (default up to 1 mm) are left out as dirt, so widen it for big "
             "marks")
     F0, F1, F2 = fid

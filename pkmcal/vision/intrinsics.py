@@ -409,7 +409,7 @@ def render_calibration_views(camera_spec, n_views: int = 15, pattern_size=(9, 6)
     -------
     list of (height, width) uint8 images
     """
-    from ..sim.camera import calibration_view_poses, render_board_view
+    from pkmcal.sim.camera import calibration_view_poses, render_board_view
 
     rng = rng if rng is not None else np.random.default_rng(0)
     poses, board = calibration_view_poses(camera_spec, n_views, pattern_size, square, rng,

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .corners import Corners, DetectionFailure, as_gray, detect_corners_opencv, detect_corners_paper
-from .spot import Spot, locate_spot_threshold, locate_spot_weighted
+from pkmcal.vision.corners import Corners, DetectionFailure, as_gray, detect_corners_opencv, detect_corners_paper
+from pkmcal.vision.spot import Spot, locate_spot_threshold, locate_spot_weighted
 
 __all__ = ["DARK_LEVEL", "SATURATED_FRACTION", "LocalMeasurement", "check_led_image", "measure_point"]
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .corners import DetectionFailure, as_gray
+from pkmcal.vision.corners import DetectionFailure, as_gray
 
 __all__ = ["Spot", "locate_spot_threshold", "locate_spot_weighted"]
 

@@ -12,7 +12,7 @@ def _load_map(path, xy_only: bool):
     import hashlib
     from pathlib import Path
 
-    from .compensation import Compensation
+    from pkmcal.compensation import Compensation
 
     path = Path(path)
     label = f"{path.name} (sha256 {hashlib.sha256(path.read_bytes()).hexdigest()})"
@@ -26,7 +26,7 @@ def _load_map(path, xy_only: bool):
 
 
 def _compensate(args) -> int:
-    from .gcode import compensate_file
+    from pkmcal.export.gcode import compensate_file
 
     try:
         comp, label = _load_map(args.map, args.xy_only)

@@ -22,11 +22,11 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from ._atomic import atomic_write
-from .errormap import ErrorMap, _robust_keep
-from .session import Session
-from .vision.datum import RigidTransform, fit_rigid, unwrap_squares
-from .workspace import CircularGrid
+from pkmcal.common.atomic import atomic_write
+from pkmcal.errormap import ErrorMap, _robust_keep
+from pkmcal.session import Session
+from pkmcal.vision.datum import RigidTransform, fit_rigid, unwrap_squares
+from pkmcal.workspace import CircularGrid
 
 __all__ = ["RESULT_COLUMNS", "process_xy_session", "process_pair", "xy_error_maps", "load_xy_results"]
 
@@ -53,9 +53,9 @@ def process_pair(root: str, row: dict, options: dict) -> dict:
     root : session folder; row : the session record; options : measure_point
         keyword arguments plus ``intrinsics`` (dict or None) and ``expected_shape``.
     """
-    from .vision.corners import DetectionFailure
-    from .vision.intrinsics import Intrinsics
-    from .vision.measure import measure_point
+    from pkmcal.vision.corners import DetectionFailure
+    from pkmcal.vision.intrinsics import Intrinsics
+    from pkmcal.vision.measure import measure_point
 
     out = {k: row[k] for k in ("point", "cycle", "direction", "seq", "x", "y", "z")}
     out.update({"frac_u": np.nan, "frac_v": np.nan, "square_white": "", "n_corners": 0, "reproj_rms_px": np.nan,

@@ -10,8 +10,8 @@ real machine has no truth to read. Three tools:
   so backlash and repeatability are real) along the verification path and
   records the *true* deviation r^target - r^p at every stop, without camera or
   indicator noise. A fast stand-in (seconds instead of an hour of images) for
-  the image-based x-y verification of :func:`pkmcal.calibration.verify_xy`, and
-  a noise-free one for :func:`pkmcal.calibration.verify_z`.
+  the image-based x-y verification of :func:`pkmcal.workflow.calibration.verify_xy`, and
+  a noise-free one for :func:`pkmcal.workflow.calibration.verify_z`.
 - :func:`oracle_compensations`: the oracle (:class:`~pkmcal.sim.OracleCompensation`)
   wrapped for :class:`~pkmcal.drivers.CompensatedMachine`, one per path (the z
   path feeds down onto the table, the x-y path approaches from all sides), so
@@ -23,7 +23,7 @@ real machine has no truth to read. Three tools:
   Gaussian localisation noise (sigma ~0.003 mm, the image pipeline's accuracy
   in ``benchmarks/bench_vision.py``) replaces the image processing. The
   readings then go through the same square unwrapping, rigid board datum and
-  outlier rejection as real images (:func:`pkmcal.xyprocess.xy_error_maps`).
+  outlier rejection as real images (:func:`pkmcal.workflow.xyprocess.xy_error_maps`).
   It is not the image pipeline: it has no black-square bias of the laser spot
   and no detection failures, and it writes no images.
 
@@ -44,10 +44,10 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from ..drivers.base import CompensatedMachine
-from ..errormap import ErrorMap
-from ..workspace import CircularGrid, cycle_plan
-from .oracle import OracleCompensation
+from pkmcal.drivers.base import CompensatedMachine
+from pkmcal.errormap import ErrorMap
+from pkmcal.workspace import CircularGrid, cycle_plan
+from pkmcal.sim.oracle import OracleCompensation
 
 __all__ = ["OracleForMachine", "oracle_compensations", "true_verification", "direct_xy_maps", "VISION_SIGMA",
            "PATHS"]
@@ -194,9 +194,9 @@ def true_verification(rig, compensation, grid: CircularGrid, *, cycles: int = 1,
     """The true deviation after compensation, measured by driving the simulated machine. Ground truth.
 
     x and y: the x-y verification path (zig-zag over ``grid``, cycles forward
-    and reverse alternately, as :func:`pkmcal.calibration.verify_xy`); at each
+    and reverse alternately, as :func:`pkmcal.workflow.calibration.verify_xy`); at each
     stop the true TCP position is read. z: the z verification path
-    (:func:`pkmcal.calibration.verify_z`: ``datum_touches`` uncompensated
+    (:func:`pkmcal.workflow.calibration.verify_z`: ``datum_touches`` uncompensated
     touches at the grid centre, then above each point, feed down, read, retreat)
     and the exact indicator compression is read (no noise, no quantisation).
 
@@ -219,7 +219,7 @@ def true_verification(rig, compensation, grid: CircularGrid, *, cycles: int = 1,
         ``"rigid"``: x-y positions are aligned to the targets by a rigid
         least-squares fit over all stops (the board datum of the image-based
         verification); None: the simulator's world frame.
-    retreat, feed_speed : z path, as :class:`pkmcal.procedures.ZScanSettings` [mm], [mm/s].
+    retreat, feed_speed : z path, as :class:`pkmcal.workflow.procedures.ZScanSettings` [mm], [mm/s].
     datum_touches : int
         Uncompensated touches at the grid centre that define z = 0.
     extrapolate : bool
@@ -233,7 +233,7 @@ def true_verification(rig, compensation, grid: CircularGrid, *, cycles: int = 1,
         carry the aligned physical positions. ``meta["measurement_time_s"]`` is
         the simulated time of the path, ``meta["kind"]`` ``"true-verification"``.
     """
-    from ..procedures import datum_index
+    from pkmcal.workflow.procedures import datum_index
 
     world = _world(rig)
     want = [d for d in ("x", "y", "z") if d in set(directions)]
@@ -263,7 +263,7 @@ def true_verification(rig, compensation, grid: CircularGrid, *, cycles: int = 1,
         target = pts[point, :2]
         m = dict(meta, measurement_time_s=float(t), xy_datum=xy_datum)
         if xy_datum == "rigid":
-            from ..vision.datum import fit_rigid
+            from pkmcal.vision.datum import fit_rigid
 
             T = fit_rigid(phys, target)
             phys = T.machine_from_board(phys)
@@ -314,7 +314,7 @@ def direct_xy_maps(rig, grid: CircularGrid, *, cycles: int = 6, directions: str 
     repeatability and the measurement time are those of a real scan. The
     reading at each stop is the laser spot's true board position plus
     N(0, ``sigma``^2) per axis, turned into the image pipeline's result (square
-    fraction and colour) and processed by :func:`pkmcal.xyprocess.xy_error_maps`
+    fraction and colour) and processed by :func:`pkmcal.workflow.xyprocess.xy_error_maps`
     (square unwrapping, rigid board datum, per-point mean and outlier rejection).
 
     Parameters
@@ -322,7 +322,7 @@ def direct_xy_maps(rig, grid: CircularGrid, *, cycles: int = 6, directions: str 
     rig : Rig
         A simulated rig with a camera (the board and the laser offset are the camera's).
     grid : CircularGrid
-    cycles, directions : as :func:`pkmcal.procedures.run_xy_scan` (the paper: 6, "blocks").
+    cycles, directions : as :func:`pkmcal.workflow.procedures.run_xy_scan` (the paper: 6, "blocks").
     compensation : Compensation, optional
         Active during the scan (the z compensation, as the paper runs x-y after z).
     sigma : float
@@ -333,10 +333,10 @@ def direct_xy_maps(rig, grid: CircularGrid, *, cycles: int = 6, directions: str 
     Returns
     -------
     (ErrorMap x, ErrorMap y, RigidTransform board -> machine)
-        As :func:`pkmcal.calibration.load_xy_maps`; ``meta["measurement_time_s"]``
+        As :func:`pkmcal.workflow.calibration.load_xy_maps`; ``meta["measurement_time_s"]``
         is the simulated scan time, ``meta["measurement"]`` ``"direct"``.
     """
-    from ..xyprocess import RESULT_COLUMNS, xy_error_maps
+    from pkmcal.workflow.xyprocess import RESULT_COLUMNS, xy_error_maps
 
     world = _world(rig)
     cam = rig.camera

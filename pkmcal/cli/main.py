@@ -9,7 +9,7 @@ __all__ = ["main"]
 
 
 def _demo(args) -> int:
-    from .demo import run_demo
+    from pkmcal.studies.demo import run_demo
 
     protocol = "paper" if args.paper else "quick" if args.quick else "default"
     result = run_demo(args.out, machine=args.machine, protocol=protocol, spacing=args.spacing,
@@ -24,7 +24,7 @@ def _demo(args) -> int:
 
 
 def _board(args) -> int:
-    from .board import scale_report, write_board_pdf
+    from pkmcal.board import scale_report, write_board_pdf
 
     if args.check:
         if args.ruler_x is None or args.ruler_y is None:
@@ -89,19 +89,19 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-progress", action="store_true", help="no progress bars")
     d.set_defaults(func=_demo)
     add_board_parser(sub)
-    from . import cli_compare
+    from pkmcal.cli import compare as cli_compare
     cli_compare.add_parser(sub)
-    from . import cli_compensate
+    from pkmcal.cli import compensate as cli_compensate
     cli_compensate.add_parser(sub)
-    from . import cli_engrave
+    from pkmcal.cli import engrave as cli_engrave
     cli_engrave.add_parser(sub)
-    from . import cli_firmware
+    from pkmcal.cli import firmware as cli_firmware
     cli_firmware.add_parser(sub)
     return ap
 
 
 def main(argv=None) -> int:
-    from .session import SessionError
+    from pkmcal.session import SessionError
 
     args = build_parser().parse_args(argv)
     try:

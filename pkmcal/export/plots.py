@@ -19,7 +19,7 @@ reproducible PDF and PNG files.
 Examples
 --------
 >>> import numpy as np
->>> from pkmcal.plots import figure_6, save_figure
+>>> from pkmcal.export.plots import figure_6, save_figure
 >>> g = np.arange(-120.0, 121.0, 10.0)
 >>> xy = np.array([(x, y) for y in g for x in g if x * x + y * y <= 127.49 ** 2])
 >>> dev = {"z": 0.01 * xy[:, 0] + 1e-4 * xy[:, 0] * xy[:, 1]}
@@ -45,7 +45,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from matplotlib.tri import Triangulation
 
-from ._atomic import atomic_open
+from pkmcal.common.atomic import atomic_open
 
 __all__ = [
     "PUBLICATION_RC",
@@ -864,7 +864,7 @@ def figure_8(points_xy, deviations: Mapping[str, Any], **kwargs: Any) -> Figure:
         Nominal engraved grid points [mm] (machine frame).
     deviations : mapping of {"x", "y"} to (N,) array_like
         Deviation of each engraved point, nominal minus found after registration [mm]
-        (:func:`pkmcal.engraving.engraving_error_maps`); NaN for points not found.
+        (:func:`pkmcal.workflow.engraving.engraving_error_maps`); NaN for points not found.
     **kwargs
         Passed to :func:`figure_deviation` (``kind="surface"`` for the paper's 3-D style).
 

@@ -20,7 +20,7 @@ where the squares meet, is the spot where it looks to be, did a stop go wrong
 - :class:`ReviewFlags` keeps the points the reviewer leaves out of the fit in
   a small JSON file *beside* the session (the raw session is never edited);
   its :attr:`~ReviewFlags.points` go to
-  ``pkmcal.calibration.load_xy_maps(..., exclude=...)``;
+  ``pkmcal.workflow.calibration.load_xy_maps(..., exclude=...)``;
 - :class:`ReviewBrowser` puts it all in an ipywidgets browser (a live kernel
   is needed to click through; everything it draws can be drawn without one).
 
@@ -41,15 +41,15 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 
-from ._atomic import atomic_write
-from .session import Session
-from .vision.corners import Corners, DetectionFailure, detect_corners_opencv, detect_corners_paper
-from .vision.measure import LocalMeasurement, measure_point
+from pkmcal.common.atomic import atomic_write
+from pkmcal.session import Session
+from pkmcal.vision.corners import Corners, DetectionFailure, detect_corners_opencv, detect_corners_paper
+from pkmcal.vision.measure import LocalMeasurement, measure_point
 
 __all__ = ["PointReview", "review_point", "rectify", "draw_review", "review_quality", "ReviewFlags",
            "ReviewBrowser", "REVIEW_FORMAT"]
 
-REVIEW_FORMAT = "pkmcal.review/1"
+REVIEW_FORMAT = "pkmcal.workflow.review/1"
 
 
 @dataclass
@@ -150,7 +150,7 @@ def review_point(session_path, point: int, cycle: int = 0, *, intrinsics=None, s
     KeyError
         The session has no stop at this point and cycle (the message lists what it has).
     """
-    from .xyprocess import RESULTS_FILE, load_xy_results
+    from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results
 
     root = Path(session_path)
     rec = Session.load(root).records()
@@ -560,7 +560,7 @@ class ReviewBrowser:
                  detector: str = "opencv", locator: str = "weighted", image_axes: str = "x+y-"):
         import ipywidgets as w
 
-        from .xyprocess import RESULTS_FILE, load_xy_results
+        from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results
 
         self.session_path = Path(session_path)
         self.flags = flags

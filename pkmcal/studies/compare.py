@@ -5,13 +5,13 @@ Two kinds of input:
 - **measured maps** (:func:`compare_maps`): a firmware height map (RRF
   ``heightmap.csv`` / Klipper ``printer.cfg``), a recorded session folder, an
   error-map CSV, or one of the bundled real bed meshes
-  (:func:`pkmcal.realmaps.list_real_maps`; ``"real"`` for all of them). The
+  (:func:`pkmcal.studies.realmaps.list_real_maps`; ``"real"`` for all of them). The
   schemes are cross-validated on the measured points
-  (:mod:`pkmcal.evaluate`: k-fold, a coarse sub-grid held out, or
+  (:mod:`pkmcal.studies.evaluate`: k-fold, a coarse sub-grid held out, or
   leave-one-out): this needs no truth and works on any machine's data.
 - **a simulated machine** (:func:`compare_machine`): the machine is calibrated
   at a series of grid spacings and every scheme is verified against the
-  simulator's truth (:func:`pkmcal.study.learning_curve`): error after
+  simulator's truth (:func:`pkmcal.studies.study.learning_curve`): error after
   compensation against measured points and session time, with the oracle as
   the floor.
 
@@ -35,10 +35,10 @@ from typing import Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from ._atomic import atomic_write
-from .errormap import ErrorMap
-from .evaluate import EVALUATIONS, best_schemes, evaluate_map, pooled, resolve_scheme
-from .fitting import SCHEMES
+from pkmcal.common.atomic import atomic_write
+from pkmcal.errormap import ErrorMap
+from pkmcal.studies.evaluate import EVALUATIONS, best_schemes, evaluate_map, pooled, resolve_scheme
+from pkmcal.fitting import SCHEMES
 
 __all__ = ["MAP_SCHEMES", "MACHINE_SCHEMES", "QUICK", "CompareResult", "available_schemes", "load_maps",
            "compare_maps", "compare_machine", "run_compare"]
@@ -111,7 +111,7 @@ def load_maps(spec) -> list[tuple[str, ErrorMap]]:
         return [(str(spec.meta.get("source", "map")), spec)]
     s = str(spec)
     try:
-        from .realmaps import list_real_maps, load_real_map
+        from pkmcal.studies.realmaps import list_real_maps, load_real_map
 
         real = list_real_maps()
     except (ImportError, FileNotFoundError):
@@ -126,11 +126,11 @@ def load_maps(spec) -> list[tuple[str, ErrorMap]]:
     path = Path(s)
     if path.is_dir():
         if (path / "xy_results.csv").is_file():
-            from .calibration import load_xy_maps
+            from pkmcal.workflow.calibration import load_xy_maps
 
             ex, ey, _ = load_xy_maps(path, progress=False)
             return [(path.name, ex), (path.name, ey)]
-        from .calibration import load_z_map
+        from pkmcal.workflow.calibration import load_z_map
 
         return [(path.name, load_z_map(path))]
     if path.is_file():
@@ -138,10 +138,10 @@ def load_maps(spec) -> list[tuple[str, ErrorMap]]:
         if path.suffix.lower() == ".csv" and sidecar.is_file():
             return [(path.stem, ErrorMap.load(path))]
         try:
-            from .firmware import load_firmware_map
+            from pkmcal.export.firmware import load_firmware_map
         except ImportError:
             raise ValueError(f"{path}: not an error map (no {sidecar.name} beside it), and this pkmcal cannot read "
-                             "firmware maps (pkmcal.firmware is missing)") from None
+                             "firmware maps (pkmcal.export.firmware is missing)") from None
         return [(path.stem, load_firmware_map(path))]
     hint = f"; bundled real maps: real (all), {', '.join(real)}" if real else ""
     raise FileNotFoundError(f"--map {s!r}: no such file, session folder or bundled map{hint}")
@@ -168,7 +168,7 @@ def compare_maps(maps, schemes=None, *, evaluation: str = "kfold", coarse_spacin
     Returns
     -------
     (DataFrame, dict)
-        The tidy table (:data:`pkmcal.evaluate.COLUMNS`) and the residuals
+        The tidy table (:data:`pkmcal.studies.evaluate.COLUMNS`) and the residuals
         ``{(source, direction): (points (N, 2), {scheme: (N,)})}``.
     """
     if evaluation not in EVALUATIONS:
@@ -203,11 +203,11 @@ def compare_machine(machine, schemes=None, *, spacing: float | None = None, spac
         of the measured maps are drawn for it); default 10 (quick: 20).
     spacings : sequence of float, optional
         The learning curve's spacings; default those of
-        :data:`pkmcal.study.DEFAULT_SPACINGS` not finer than ``spacing``.
+        :data:`pkmcal.studies.study.DEFAULT_SPACINGS` not finer than ``spacing``.
     cycles : int, optional
         Measurement cycles (default 2; quick 1).
     measurement : {"direct", "procedure"}
-        x-y measurement (see :func:`pkmcal.study.calibrate_and_verify`).
+        x-y measurement (see :func:`pkmcal.studies.study.calibrate_and_verify`).
     verify_spacing : float, optional
         Verification grid [mm]; default half the finest spacing.
     evaluation, k : the cross-validation of the measured maps (k-fold: k folds, default 5, quick 3).
@@ -219,8 +219,8 @@ def compare_machine(machine, schemes=None, *, spacing: float | None = None, spac
         the measured maps at ``spacing``), ``after`` ({scheme: {direction:
         ErrorMap}} at ``spacing``), ``settings``.
     """
-    from .sim.spec import load_machine_spec
-    from .study import DEFAULT_SPACINGS, calibrate_and_verify, learning_curve
+    from pkmcal.sim.spec import load_machine_spec
+    from pkmcal.studies.study import DEFAULT_SPACINGS, calibrate_and_verify, learning_curve
 
     spec = load_machine_spec(machine)
     if schemes is None:
@@ -283,7 +283,7 @@ def _pivot(frame: pd.DataFrame, index: list[str], metric: str = "mean_abs") -> p
 
 
 def _save(fig, stem: Path) -> list[Path]:
-    from .plots import save_figure
+    from pkmcal.export.plots import save_figure
 
     return save_figure(fig, stem)
 
@@ -316,7 +316,7 @@ def _map_summary(frame: pd.DataFrame, best: pd.DataFrame, evaluation: str, schem
 
 
 def _machine_summary(res: dict, best: pd.DataFrame, files, wall: float) -> str:
-    from .study import session_needed
+    from pkmcal.studies.study import session_needed
 
     st = res["settings"]
     curve = res["curve"]
@@ -390,7 +390,7 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
     -------
     CompareResult
     """
-    from .plots_compare import figure_learning_curves, figure_residual_maps, plot_scheme_bars
+    from pkmcal.studies.plots import figure_learning_curves, figure_residual_maps, plot_scheme_bars
 
     if (maps is None) == (machine is None):
         raise ValueError("give exactly one of --map and --machine")

@@ -80,7 +80,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._atomic import atomic_open
+from pkmcal.common.atomic import atomic_open
 
 __all__ = ["GcodeError", "GcodeState", "Move", "CompensateReport", "compensate_lines", "compensate_file",
            "iter_moves", "run_gcode", "DEFAULT_TOLERANCE", "HEADER_TAG"]
@@ -1348,7 +1348,7 @@ def compensate_file(src, dst, compensation, **kwargs) -> CompensateReport:
             raise FileNotFoundError(f"{src}: no such G-code file")
         raise GcodeError(src, None, "not a regular file")
     if isinstance(compensation, (str, os.PathLike)):
-        from .compensation import Compensation
+        from pkmcal.compensation import Compensation
 
         map_path = Path(compensation)
         raw = map_path.read_bytes()

@@ -35,7 +35,7 @@ Maps on a nearly square lattice (firmware meshes round node positions to
 so that the grid interpolators accept them.
 
 x-y maps: the compensation fits x and y as functions of the *physical*
-position (:func:`pkmcal.calibration.fit_xy`; grid schemes by inverse
+position (:func:`pkmcal.workflow.calibration.fit_xy`; grid schemes by inverse
 resampling on the commanded lattice). Cross-validating one direction's map here
 fits each scheme directly on (commanded x-y -> deviation), the same map the
 grid schemes interpolate, so all schemes are compared on one footing; the
@@ -56,8 +56,8 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from .errormap import ErrorMap
-from .fitting import SCHEMES, Fitter, make_fitter
+from pkmcal.errormap import ErrorMap
+from pkmcal.fitting import SCHEMES, Fitter, make_fitter
 
 __all__ = ["COLUMNS", "METRICS", "EVALUATIONS", "error_metrics", "scheme_kwargs", "resolve_scheme",
            "make_scheme", "fit_timed", "kfold_splits", "map_lattice", "coarse_mask", "kfold", "held_out_grid",

@@ -3,13 +3,13 @@
 How many points must be measured for a given accuracy, which scheme gets
 there first, and how does that change from machine to machine? Both questions
 are answered by calibrating simulated machines and verifying them against the
-simulator's truth (:mod:`pkmcal.sim.truth`), so this module is for simulated
+simulator's truth (:mod:`pkmcal.studies.truth`), so this module is for simulated
 machines only.
 
 - :func:`calibrate_and_verify` is one unit of work: measure a machine at one
   grid spacing (z by the simulated indicator procedure; x-y by the image
   procedure or the direct measurement model), fit every scheme, verify each
-  one and the oracle by :func:`pkmcal.sim.truth.true_verification`, and return
+  one and the oracle by :func:`pkmcal.studies.truth.true_verification`, and return
   tidy rows.
 - :func:`learning_curve` runs it over a series of spacings: error after
   compensation against the number of measured points and the simulated time
@@ -67,10 +67,10 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from ._atomic import atomic_write
-from ._toml import read_toml
-from .evaluate import METRICS, error_metrics, make_scheme, resolve_scheme, scheme_kwargs
-from .workspace import CircularGrid
+from pkmcal.common.atomic import atomic_write
+from pkmcal.common.tomlfile import read_toml
+from pkmcal.studies.evaluate import METRICS, error_metrics, make_scheme, resolve_scheme, scheme_kwargs
+from pkmcal.workspace import CircularGrid
 
 __all__ = ["DEFAULT_SPACINGS", "MEASUREMENTS", "Z_ONLY_SCHEMES", "RESULT_COLUMNS", "StudyError", "Study", "load_study",
            "study_from_dict", "calibrate_and_verify", "run_task", "learning_curve", "session_needed", "run_study",
@@ -100,10 +100,10 @@ def build_compensation(maps: dict, scheme: str, geometry, *, z: float = 0.0):
     ----------
     maps : dict
         ``{"z": ErrorMap}`` and/or ``{"x": ErrorMap, "y": ErrorMap}`` (x-y maps
-        with physical positions, as from :func:`pkmcal.calibration.load_xy_maps`).
+        with physical positions, as from :func:`pkmcal.workflow.calibration.load_xy_maps`).
     scheme : str
         Scheme name; ``"model"``/``"hybrid"`` get the nominal ``geometry``, the
-        direction and the plane ``z`` (:func:`pkmcal.evaluate.scheme_kwargs`).
+        direction and the plane ``z`` (:func:`pkmcal.studies.evaluate.scheme_kwargs`).
     geometry : DeltaGeometry
         The controller's nominal geometry.
 
@@ -116,8 +116,8 @@ def build_compensation(maps: dict, scheme: str, geometry, *, z: float = 0.0):
         The z-only compensation (the z verification runs with it, as in the
         paper) and the full one of eq. 11 (the x-y verification runs with it).
     """
-    from .calibration import fit_map, fit_xy, region_of
-    from .compensation import Compensation
+    from pkmcal.workflow.calibration import fit_map, fit_xy, region_of
+    from pkmcal.compensation import Compensation
 
     fz = fx = fy = None
     if "z" in maps:
@@ -149,7 +149,7 @@ def build_compensation(maps: dict, scheme: str, geometry, *, z: float = 0.0):
 def _camera_intrinsics(rig, seed: int):
     import cv2
 
-    from .vision.intrinsics import calibrate_camera, render_calibration_views
+    from pkmcal.vision.intrinsics import calibrate_camera, render_calibration_views
 
     views = render_calibration_views(rig.camera.spec, n_views=15, pattern_size=(9, 6), square=3.0,
                                      rng=np.random.default_rng(seed))
@@ -163,7 +163,7 @@ def _machine_name(machine) -> str:
 
 
 def _load_machine(machine):
-    from .sim.spec import MachineSpec, load_machine_spec, machine_spec_from_dict
+    from pkmcal.sim.spec import MachineSpec, load_machine_spec, machine_spec_from_dict
 
     if isinstance(machine, MachineSpec):
         return machine
@@ -195,7 +195,7 @@ def calibrate_and_verify(machine, spacing: float, schemes: Sequence[str], *, cyc
     grid of ``spacing``, ``cycles`` cycles, 3 forward + 3 reverse for 6), then x-y
     with the cubic z compensation active; every scheme is fitted to the same
     maps (:func:`build_compensation`) and verified with
-    :func:`pkmcal.sim.truth.true_verification` on the ``verify_spacing`` grid (z
+    :func:`pkmcal.studies.truth.true_verification` on the ``verify_spacing`` grid (z
     with the z-only compensation, x-y with the full one), and so is the oracle,
     in the same run conditions.
 
@@ -211,8 +211,8 @@ def calibrate_and_verify(machine, spacing: float, schemes: Sequence[str], *, cyc
         x and y together or not at all.
     measurement : {"direct", "procedure"}
         How x-y is measured: ``"procedure"`` renders and processes camera images
-        (:func:`pkmcal.procedures.run_xy_scan`, ~40 ms of image work per stop);
-        ``"direct"`` is the measurement model of :func:`pkmcal.sim.truth.direct_xy_maps`
+        (:func:`pkmcal.workflow.procedures.run_xy_scan`, ~40 ms of image work per stop);
+        ``"direct"`` is the measurement model of :func:`pkmcal.studies.truth.direct_xy_maps`
         (the machine really moves; the spot's true position plus vision noise
         replaces the images). z always runs the indicator procedure.
     verify_spacing, verify_cycles : the verification grid [mm] and its cycles.
@@ -220,7 +220,7 @@ def calibrate_and_verify(machine, spacing: float, schemes: Sequence[str], *, cyc
         Noise seed of the simulated rig (default: the machine's).
     xy_sigma : float, optional
         Localisation noise of the direct model [mm] (default
-        :data:`pkmcal.sim.truth.VISION_SIGMA`).
+        :data:`pkmcal.studies.truth.VISION_SIGMA`).
     sample, task_id : labels copied into the rows.
     work_dir : path, optional
         Where the sessions go (default: a temporary folder, deleted afterwards).
@@ -238,10 +238,10 @@ def calibrate_and_verify(machine, spacing: float, schemes: Sequence[str], *, cyc
         time [s] of the measurement (``session_s``: the scan that measured that
         direction; ``z_session_s``, ``xy_session_s``: both scans, all cycles).
     """
-    from .calibration import load_xy_maps, load_z_map, z_compensation
-    from .drivers.sim import open_sim_rig
-    from .procedures import ZScanSettings, run_xy_scan, run_z_scan
-    from .sim.truth import VISION_SIGMA, direct_xy_maps, true_verification
+    from pkmcal.workflow.calibration import load_xy_maps, load_z_map, z_compensation
+    from pkmcal.drivers.sim import open_sim_rig
+    from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan
+    from pkmcal.studies.truth import VISION_SIGMA, direct_xy_maps, true_verification
 
     if measurement not in MEASUREMENTS:
         raise ValueError(f"measurement must be one of {', '.join(MEASUREMENTS)}, got {measurement!r}")
@@ -347,8 +347,8 @@ def learning_curve(machine, schemes: Sequence[str], spacings: Iterable[float] = 
     One :func:`calibrate_and_verify` per spacing on the same machine (each with
     its own noise stream); the oracle's rows give the floor at each spacing.
     The session time is the simulated measurement time on the machine: the z
-    scan's clock (:func:`pkmcal.procedures.run_z_scan`) and the x-y scan's
-    (:func:`pkmcal.procedures.run_xy_scan`; the direct model runs the same
+    scan's clock (:func:`pkmcal.workflow.procedures.run_z_scan`) and the x-y scan's
+    (:func:`pkmcal.workflow.procedures.run_xy_scan`; the direct model runs the same
     motions and frame times, so its clock is the same). It leaves out the image
     processing (the paper's Table I: 23 min per 2053-point cycle; pkmcal: a few
     seconds) and the setup.
@@ -691,7 +691,7 @@ def study_from_dict(data: dict, *, source: str = "<dict>", base_dir=None) -> Stu
         Naming ``source`` and the field (and, for a sampled machine that is
         not valid, the sample and the machine field).
     """
-    from .sim.spec import MachineSpecError, load_machine_spec, machine_spec_from_dict, preset_names
+    from pkmcal.sim.spec import MachineSpecError, load_machine_spec, machine_spec_from_dict, preset_names
 
     if not isinstance(data, dict):
         raise StudyError(f"{source}: a study must be a table of fields, got {type(data).__name__}")

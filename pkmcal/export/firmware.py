@@ -81,12 +81,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_write
-from .errormap import ErrorMap
-from .fitting.base import Fitter
-from .fitting.grid import _infer_spacing
-from .fitting.mesh import (RRF_EDGE_EPSILON, KlipperMeshFitter, RRFMeshFitter, klipper_algorithm, klipper_pad,
-                           nodes_from_data)
+from pkmcal.common.atomic import atomic_write
+from pkmcal.errormap import ErrorMap
+from pkmcal.fitting.base import Fitter
+from pkmcal.fitting.grid import _infer_spacing
+from pkmcal.fitting.mesh import (RRF_EDGE_EPSILON, KlipperMeshFitter, RRFMeshFitter, klipper_algorithm, klipper_pad,
+                                 nodes_from_data)
 
 __all__ = ["FirmwareMapError", "FirmwareMesh", "read_rrf_heightmap", "read_klipper_mesh", "klipper_profiles",
            "read_firmware_mesh", "load_firmware_map", "mesh_error_map", "fitter_from_mesh",
@@ -634,7 +634,7 @@ def mesh_error_map(mesh: FirmwareMesh) -> ErrorMap:
 
 def _circular_grid(mesh: FirmwareMesh) -> dict | None:
     """A CircularGrid dict whose points are exactly the measured nodes (round beds), else None."""
-    from .workspace import CircularGrid
+    from pkmcal.workspace import CircularGrid
 
     if not mesh.params.get("round_bed"):
         return None
@@ -705,7 +705,7 @@ def fitter_from_mesh(mesh, *, profile: str | None = None, format: str | None = N
 
 
 def _source_kind(source):
-    from .compensation import Compensation
+    from pkmcal.compensation import Compensation
 
     if isinstance(source, FirmwareMesh):
         source = mesh_error_map(source)

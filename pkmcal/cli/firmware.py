@@ -13,8 +13,8 @@ _RRF_DEFAULT_MAX = 441
 
 def _load_source(path: str):
     """A Compensation (JSON) or a z error map (CSV with its .json sidecar)."""
-    from .compensation import Compensation
-    from .errormap import ErrorMap
+    from pkmcal.compensation import Compensation
+    from pkmcal.errormap import ErrorMap
 
     p = Path(path)
     if p.suffix.lower() == ".csv":
@@ -23,7 +23,7 @@ def _load_source(path: str):
 
 
 def _export(args) -> int:
-    from .firmware import write_klipper_mesh, write_rrf_heightmap
+    from pkmcal.export.firmware import write_klipper_mesh, write_rrf_heightmap
 
     src = _load_source(args.map)
     if args.format == "rrf":
@@ -53,7 +53,7 @@ def _export(args) -> int:
 
 
 def _import(args) -> int:
-    from .firmware import read_firmware_mesh
+    from pkmcal.export.firmware import read_firmware_mesh
 
     mesh = read_firmware_mesh(args.file, profile=args.profile, format=args.format)
     emap = mesh.to_error_map()

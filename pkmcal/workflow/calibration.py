@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .compensation import Compensation, Region
-from .errormap import ErrorMap, default_setup, deviation_stats, z_error_map
-from .fitting import Fitter, make_fitter
-from .fitting.grid import _GridFitter
-from .procedures import ZScanSettings, run_z_scan, session_grid
-from .session import Session
-from .workspace import CircularGrid
+from pkmcal.compensation import Compensation, Region
+from pkmcal.errormap import ErrorMap, default_setup, deviation_stats, z_error_map
+from pkmcal.fitting import Fitter, make_fitter
+from pkmcal.fitting.grid import _GridFitter
+from pkmcal.workflow.procedures import ZScanSettings, run_z_scan, session_grid
+from pkmcal.session import Session
+from pkmcal.workspace import CircularGrid
 
 __all__ = ["load_z_map", "fit_map", "z_compensation", "region_of", "verify_z", "table2_rows", "fit_xy", "load_verification",
            "xyz_compensation", "load_xy_maps", "verify_xy"]
@@ -194,7 +194,7 @@ def load_xy_maps(session_path, *, square: float = 10.0, board_scale=(1.0, 1.0), 
     -------
     (ErrorMap x, ErrorMap y, RigidTransform board -> machine)
     """
-    from .xyprocess import RESULTS_FILE, load_xy_results, process_xy_session, xy_error_maps
+    from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results, process_xy_session, xy_error_maps
 
     session = Session.load(session_path)
     grid = session_grid(session)
@@ -253,7 +253,7 @@ def verify_xy(rig, compensation, grid: CircularGrid, session_path, *, cycles: in
     """
     import shutil
 
-    from .procedures import run_xy_scan
+    from pkmcal.workflow.procedures import run_xy_scan
 
     run_xy_scan(rig, session_path, grid, cycles=cycles, directions="alternate", compensation=compensation,
                 resume=resume, progress=progress, kind="xy-verification")

@@ -1,4 +1,4 @@
-"""``pkmcal compare`` and ``pkmcal study``: the command lines of :mod:`pkmcal.compare` and :mod:`pkmcal.study`."""
+"""``pkmcal compare`` and ``pkmcal study``: the command lines of :mod:`pkmcal.studies.compare` and :mod:`pkmcal.studies.study`."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ __all__ = ["add_parser"]
 
 
 def _compare(args) -> int:
-    from .compare import run_compare
+    from pkmcal.studies.compare import run_compare
 
     maps = args.map
     res = run_compare(args.out, maps=maps, machine=args.machine, schemes=args.schemes, spacing=args.spacing,
@@ -24,7 +24,7 @@ def _compare(args) -> int:
 
 
 def _study(args) -> int:
-    from .study import load_study, run_study
+    from pkmcal.studies.study import load_study, run_study
 
     study = load_study(args.file)
     executor = None

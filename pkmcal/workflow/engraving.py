@@ -12,7 +12,7 @@ The workflow, one function per step:
    :func:`process_scan` -- detect the marks, match them to the grid, register
    (rigid least squares), and the error maps :func:`engraving_error_maps`,
    ``Delta x_v^d = x^d - x^p`` (the same convention as
-   :func:`pkmcal.xyprocess.xy_error_maps`: the correction to add to a command).
+   :func:`pkmcal.workflow.xyprocess.xy_error_maps`: the correction to add to a command).
 4. :func:`verify_by_engraving` -- all of it on the simulator (engrave, scan, process).
 
 The scanner's own scale error (a few 0.01 %) would show as a machine scale
@@ -30,10 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errormap import ErrorMap, deviation_stats
-from .vision.engraved import (MarkDetection, MarkMatch, RegistrationReport, ScanError,
-                              ScannerCalibration, calibrate_scanner, detect_marks, match_marks)
-from .workspace import PAPER_RADIUS
+from pkmcal.errormap import ErrorMap, deviation_stats
+from pkmcal.vision.engraved import (MarkDetection, MarkMatch, RegistrationReport, ScanError,
+                                    ScannerCalibration, calibrate_scanner, detect_marks, match_marks)
+from pkmcal.workspace import PAPER_RADIUS
 
 __all__ = ["A4_LANDSCAPE", "DIALECTS", "engraving_grid", "engraving_fiducials", "engraving_order", "engraving_gcode",
            "EngraveRun", "engrave_on_rig", "engraving_error_maps", "ScanFileError", "read_scan", "process_scan",
@@ -389,7 +389,7 @@ def engrave_on_rig(rig, points, compensation=None, *, fiducials="auto", power: f
     """
     from tqdm.auto import tqdm
 
-    from .drivers.base import CompensatedMachine
+    from pkmcal.drivers.base import CompensatedMachine
 
     if not 0 < float(power) <= 1:
         raise ValueError(f"power must be the laser output in (0, 1], got {power!r}")
@@ -436,7 +436,7 @@ def engraving_error_maps(match: MarkMatch, *, z: float = 0.0, compensated: bool 
 
     ``deviation = nominal - measured`` (machine frame, after the rigid
     registration): the correction to add to a command, the convention of
-    :func:`pkmcal.xyprocess.xy_error_maps` (Delta r^d = r^d - r^p). Grid
+    :func:`pkmcal.workflow.xyprocess.xy_error_maps` (Delta r^d = r^d - r^p). Grid
     points without a mark are flagged "missing" (deviation NaN).
 
     Parameters
@@ -685,8 +685,8 @@ def verify_by_engraving(rig, compensation=None, *, spacing: float = 4.0, dpi: fl
         With the G-code of the run, the engraving record and the scan's ground
         truth (``truth``, ``truth_point``: for tests and benchmarks only).
     """
-    from .sim.engrave import BurnSpec, SheetSpec, burn_marks
-    from .sim.scanner import ScannerSpec, scan_reference, scan_sheet
+    from pkmcal.sim.engrave import BurnSpec, SheetSpec, burn_marks
+    from pkmcal.sim.scanner import ScannerSpec, scan_reference, scan_sheet
 
     world = getattr(rig, "world", None)
     if world is None or not hasattr(world, "burns"):

@@ -23,17 +23,17 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ._atomic import atomic_write
-from .calibration import (fit_map, load_xy_maps, load_z_map, region_of, table2_rows, verify_xy, verify_z,
-                          xyz_compensation)
-from .compensation import Compensation
-from .drivers.sim import open_sim_rig
-from .errormap import table2_frame
-from .plots import figure_6, figure_7, figure_8, figure_9, publication_style, save_figure
-from .procedures import ZScanSettings, run_xy_scan, run_z_scan
-from .sim.oracle import OracleCompensation
-from .table2 import PAPER_TABLE2_FULL, comparison_layout, paper_layout, to_markdown, write_table2
-from .workspace import CircularGrid
+from pkmcal.common.atomic import atomic_write
+from pkmcal.workflow.calibration import (fit_map, load_xy_maps, load_z_map, region_of, table2_rows, verify_xy, verify_z,
+                                         xyz_compensation)
+from pkmcal.compensation import Compensation
+from pkmcal.drivers.sim import open_sim_rig
+from pkmcal.errormap import table2_frame
+from pkmcal.export.plots import figure_6, figure_7, figure_8, figure_9, publication_style, save_figure
+from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan
+from pkmcal.sim.oracle import OracleCompensation
+from pkmcal.export.table2 import PAPER_TABLE2_FULL, comparison_layout, paper_layout, to_markdown, write_table2
+from pkmcal.workspace import CircularGrid
 
 __all__ = ["PROTOCOLS", "DEFAULT_SCHEMES", "PAPER_TABLE2", "PAPER_TABLE1", "run_demo", "DemoResult"]
 
@@ -52,7 +52,7 @@ DEFAULT_SCHEMES = ("cubic", "bicubic", "bilinear")
 
 # The paper's Table II [mm]: (direction, stage) -> (mean abs, max abs) of the digital-indicator (z)
 # and camera-laser (x, y) columns; all three columns, engraving included, are in
-# pkmcal.table2.PAPER_TABLE2_FULL.
+# pkmcal.export.table2.PAPER_TABLE2_FULL.
 PAPER_TABLE2 = {(d, stage): v for (setup, d, stage), v in PAPER_TABLE2_FULL.items() if setup != "engraving"}
 # The paper's Table I, for one cycle of 2053 points.
 PAPER_TABLE1 = {"z_measurement_min": 61.0, "xy_measurement_min": 58.0, "image_processing_min": 23.0,
@@ -76,7 +76,7 @@ def _camera_intrinsics(rig, out: Path, seed: int):
     """Calibrate the simulated camera from views of a small chessboard, as an operator would."""
     import cv2
 
-    from .vision.intrinsics import calibrate_camera, render_calibration_views
+    from pkmcal.vision.intrinsics import calibrate_camera, render_calibration_views
 
     views = render_calibration_views(rig.camera.spec, n_views=15, pattern_size=(9, 6), square=3.0,
                                      rng=np.random.default_rng(seed))
@@ -203,7 +203,7 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
     engraved = {}
     if xy and engrave:
         # ---- verification by engraving (section 3.3): the same machine, a real job, a second instrument
-        from .engraving import verify_by_engraving
+        from pkmcal.workflow.engraving import verify_by_engraving
 
         t = time.perf_counter()
         xy_rank = table2_frame([r for r in rows if r["stage"] == "after" and r["scheme"] != "oracle"

@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from ._atomic import atomic_write
-from .drivers.base import CompensatedMachine, IndicatorError, Rig
-from .drivers.safety import SafeCompensatedMachine
-from .session import Session
-from .workspace import CircularGrid, cycle_plan
+from pkmcal.common.atomic import atomic_write
+from pkmcal.drivers.base import CompensatedMachine, IndicatorError, Rig
+from pkmcal.drivers.safety import SafeCompensatedMachine
+from pkmcal.session import Session
+from pkmcal.workspace import CircularGrid, cycle_plan
 
 __all__ = ["Z_COLUMNS", "ZScanSettings", "IndicatorRangeError", "z_plan", "run_z_scan", "datum_index",
            "session_grid", "XY_COLUMNS", "XYScanSettings", "xy_plan", "run_xy_scan", "take_image_pair"]
@@ -270,7 +270,7 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
     images go into the session as PNG (``images/cCC/pPPPPP_laser.png`` and
     ``_led.png``) before the record that names them is appended, so a record
     always points at complete files. Processing is a separate batch step
-    (:func:`pkmcal.xyprocess.process_xy_session`).
+    (:func:`pkmcal.workflow.xyprocess.process_xy_session`).
 
     Parameters
     ----------
@@ -386,7 +386,7 @@ def take_image_pair(machine, camera, settings: XYScanSettings | None = None, *, 
 
 
 def _grab(camera, where, which: str) -> np.ndarray:
-    from .drivers.base import DeviceError
+    from pkmcal.drivers.base import DeviceError
 
     at = ""
     if where is not None:

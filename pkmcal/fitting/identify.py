@@ -61,8 +61,8 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
 
-from .errormap import ErrorMap
-from .kinematics import DeltaGeometry, UnreachableError, carriages_from_position, position_from_carriages
+from pkmcal.errormap import ErrorMap
+from pkmcal.kinematics import DeltaGeometry, UnreachableError, carriages_from_position, position_from_carriages
 
 __all__ = ["FAMILIES", "DATUM_PARAMETERS", "PRESETS", "GEOMETRY_NAMES", "DeltaModel", "Degeneracy",
            "IdentificationResult", "Observation", "identify_geometry", "identify_observations",
@@ -386,7 +386,7 @@ class Observation:
         "forward": ``points`` are (N, 3) commanded positions and ``values`` =
         r^d - r^p in ``direction`` (an error map). "inverse": ``points`` are
         (N, 2) physical x-y targets of a scan at height ``z`` and ``values`` =
-        command - target (what :func:`pkmcal.calibration.fit_xy` gives a fitter).
+        command - target (what :func:`pkmcal.workflow.calibration.fit_xy` gives a fitter).
     points : ndarray
     values : (N,) ndarray [mm]
     z : float
@@ -1095,8 +1095,8 @@ def identify_geometry(maps, nominal: DeltaGeometry, *, free="full", z_plane: flo
     Parameters
     ----------
     maps : ErrorMap, list of ErrorMap, or dict direction -> ErrorMap
-        Any of the z map (:func:`pkmcal.calibration.load_z_map`) and the x and
-        y maps (:func:`pkmcal.calibration.load_xy_maps`); usable points only.
+        Any of the z map (:func:`pkmcal.workflow.calibration.load_z_map`) and the x and
+        y maps (:func:`pkmcal.workflow.calibration.load_xy_maps`); usable points only.
         Each map's own commanded heights (``points[:, 2]``) are used.
     nominal : DeltaGeometry
         The controller's geometry (what the machine was commanded with).
@@ -1132,7 +1132,7 @@ def identify_geometry(maps, nominal: DeltaGeometry, *, free="full", z_plane: flo
         sees them. The final pass has no pull.
     xy_height : {"physical", "commanded"}
         How the x-y maps were scanned: "physical" with the z compensation
-        active (:func:`pkmcal.procedures.run_xy_scan` with ``z_compensation``,
+        active (:func:`pkmcal.workflow.procedures.run_xy_scan` with ``z_compensation``,
         the paper's protocol), so the tool was at the grid's height;
         "commanded" without, so the command was at the grid's height. Tilted
         towers make the x-y deviation depend on the height.
@@ -1179,7 +1179,7 @@ def model_compensation(result: IdentificationResult, region, *, z: float | None 
     ----------
     result : IdentificationResult
     region : Region
-        The calibrated region (e.g. :func:`pkmcal.calibration.region_of` of a map).
+        The calibrated region (e.g. :func:`pkmcal.workflow.calibration.region_of` of a map).
     z : float, optional
         Working height of the compensated plane [mm]; default ``result.z_plane``.
     directions : iterable of str, optional
@@ -1196,8 +1196,8 @@ def model_compensation(result: IdentificationResult, region, *, z: float | None 
         Whose fitters are :class:`~pkmcal.fitting.model.ModelFitter` objects
         (scheme "model") built on ``result``.
     """
-    from .compensation import Compensation
-    from .fitting.model import ModelFitter
+    from pkmcal.compensation import Compensation
+    from pkmcal.fitting.model import ModelFitter
 
     dirs = result.directions if directions is None else tuple(directions)
     bad = [d for d in dirs if d not in ("x", "y", "z")]
@@ -1223,7 +1223,7 @@ def hybrid_compensation(result: IdentificationResult, maps, region, *, residual:
     maps : ErrorMap, list of ErrorMap, or dict direction -> ErrorMap
         The maps whose residuals to fit (usually those identified from). The z
         map is fitted at its commanded x-y; x and y maps at their physical
-        positions (``ErrorMap.physical``), as :func:`pkmcal.calibration.fit_xy` does.
+        positions (``ErrorMap.physical``), as :func:`pkmcal.workflow.calibration.fit_xy` does.
     region : Region
         The calibrated region.
     residual, residual_options
@@ -1236,8 +1236,8 @@ def hybrid_compensation(result: IdentificationResult, maps, region, *, residual:
     Compensation
         With a "hybrid" fitter for each map's direction.
     """
-    from .compensation import Compensation
-    from .fitting.model import HybridFitter
+    from pkmcal.compensation import Compensation
+    from pkmcal.fitting.model import HybridFitter
 
     zz = result.z_plane if z is None else float(z)
     fitters, meta = {}, {}

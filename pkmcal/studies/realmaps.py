@@ -11,12 +11,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errormap import ErrorMap
-from .firmware import load_firmware_map
+from pkmcal.errormap import ErrorMap
+from pkmcal.export.firmware import load_firmware_map
 
 __all__ = ["REAL_MAPS_DIR", "list_real_maps", "real_map_path", "load_real_map"]
 
-REAL_MAPS_DIR = Path(__file__).resolve().parents[1] / "data" / "heightmaps"
+REAL_MAPS_DIR = Path(__file__).resolve().parents[2] / "data" / "heightmaps"
 """Where the maps are: ``<repository>/data/heightmaps``."""
 
 _SUFFIXES = (".cfg", ".csv")

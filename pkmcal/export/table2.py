@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ._atomic import atomic_write
-from .errormap import SETUPS
+from pkmcal.common.atomic import atomic_write
+from pkmcal.errormap import SETUPS
 
 __all__ = ["PAPER_TABLE2_FULL", "SETUP_TITLES", "ROW_TITLES", "paper_layout", "comparison_layout",
            "to_markdown", "to_latex", "write_table2", "after_scheme"]

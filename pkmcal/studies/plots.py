@@ -1,9 +1,9 @@
 """Figures of scheme comparisons: learning curves, residual maps, error bars.
 
-Like :mod:`pkmcal.plots`, every function builds a pyplot-free
-:class:`~matplotlib.figure.Figure` in :func:`~pkmcal.plots.publication_style`
+Like :mod:`pkmcal.export.plots`, every function builds a pyplot-free
+:class:`~matplotlib.figure.Figure` in :func:`~pkmcal.export.plots.publication_style`
 (or draws on a given ``ax`` and returns its figure), never shows it, and the
-figures are saved with :func:`~pkmcal.plots.save_figure`.
+figures are saved with :func:`~pkmcal.export.plots.save_figure`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from .plots import plot_deviation_map, publication_style
+from pkmcal.export.plots import plot_deviation_map, publication_style
 
 __all__ = ["plot_learning_curve", "figure_learning_curves", "figure_residual_maps", "plot_scheme_bars",
            "scheme_colors"]
@@ -92,7 +92,7 @@ def plot_learning_curve(frame: pd.DataFrame, ax=None, *, direction: str | None =
     Parameters
     ----------
     frame : DataFrame
-        A :func:`pkmcal.study.learning_curve` (or study) table: columns
+        A :func:`pkmcal.studies.study.learning_curve` (or study) table: columns
         ``spacing, n_points, direction, scheme, <metric>, session_s``. Several
         machine samples are summarised by their median per point.
     ax : matplotlib.axes.Axes, optional
@@ -195,7 +195,7 @@ def figure_residual_maps(points_xy, residuals: Mapping[str, Any], *, title: str 
         so one wild point does not wash the others out).
     ncols : int, optional
         Panels per row (default up to 4).
-    radius, center, max_edge : as :func:`pkmcal.plots.plot_deviation_map`.
+    radius, center, max_edge : as :func:`pkmcal.export.plots.plot_deviation_map`.
 
     Returns
     -------
@@ -245,7 +245,7 @@ def plot_scheme_bars(frame: pd.DataFrame, ax=None, *, metric: str = "mean_abs", 
     Parameters
     ----------
     frame : DataFrame
-        An evaluation table (:mod:`pkmcal.evaluate`, pooled rows used) or a
+        An evaluation table (:mod:`pkmcal.studies.evaluate`, pooled rows used) or a
         learning-curve / study table (medians over the rows of a group).
     ax : Axes, optional
     metric : str

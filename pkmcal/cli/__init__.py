@@ -1,0 +1,5 @@
+"""The ``pkmcal`` command: :func:`pkmcal.cli.main.main` and one module per subcommand."""
+
+from pkmcal.cli.main import main
+
+__all__ = ["main"]
