@@ -1,9 +1,9 @@
-"""pytest options of the test suite: ``--hardware=RIGFILE`` runs tests/test_hardware.py on a real rig.
+"""pytest options of the test suite: ``--hardware=RIGFILE`` runs tests/drivers/test_hardware.py on a real rig.
 
 Without the option every hardware test is skipped. With it, the ``hardware_rig``
 fixture opens the rig the file describes (once per module) and closes it after::
 
-    python -m pytest tests/test_hardware.py --hardware=my_rig.toml
+    python -m pytest tests/drivers/test_hardware.py --hardware=my_rig.toml
 
 A simulated rig file (``examples/rigs/sim.toml``) works too: a dry run of the
 hardware tests themselves.
@@ -14,7 +14,7 @@ import pytest
 
 def pytest_addoption(parser):
     parser.addoption("--hardware", action="store", default=None, metavar="RIGFILE",
-                     help="run the hardware tests (tests/test_hardware.py) on the rig described by RIGFILE; "
+                     help="run the hardware tests (tests/drivers/test_hardware.py) on the rig described by RIGFILE; "
                           "they are skipped without it")
 
 

@@ -1,4 +1,4 @@
-"""Checks of a real rig: run with ``python -m pytest tests/test_hardware.py --hardware=RIGFILE``.
+"""Checks of a real rig: run with ``python -m pytest tests/drivers/test_hardware.py --hardware=RIGFILE``.
 
 Skipped without ``--hardware``. They move the machine only after homing, and
 only down from the homed position by a few millimetres above the centre (a

@@ -323,7 +323,7 @@ def test_load_verification_reads_a_run_folder_of_notebook_06(tmp_path):
     from pkmcal.workflow.calibration import load_verification, load_xy_maps, load_z_map
     from pkmcal.vision.intrinsics import Intrinsics
 
-    data = Path(__file__).resolve().parents[1] / "data"
+    data = Path(__file__).resolve().parents[2] / "data"
     run = tmp_path / "run"
     shutil.copytree(data / "sample_z_session", run / "bilinear")
     shutil.copytree(data / "sample_xy_session", run / "xy_bilinear")

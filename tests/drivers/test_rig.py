@@ -11,7 +11,7 @@ from pkmcal.drivers import (Camera, DeviceError, HardwareRig, Indicator, Machine
                             is_rig_file, load_rig_file, open_rig)
 from pkmcal.sim import MachineSpecError, load_machine_spec
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "rigs"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "rigs"
 
 REAL = """
 [rig]

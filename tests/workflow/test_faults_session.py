@@ -32,7 +32,7 @@ from pkmcal.sim import SimWorld
 from pkmcal.sim.camera import camera_for_world
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 GRID = CircularGrid(PAPER_RADIUS, 40.0)          # 37 points
 CYCLES = 2
 SETTINGS = ZScanSettings(datum_touches=3, read_retries=2)
