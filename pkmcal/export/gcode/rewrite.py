@@ -1,0 +1,764 @@
+"""The G-code rewriter: a job's moves rewritten through a compensation, split within a tolerance.
+
+:func:`compensate_lines` streams a program through the interpreter
+(:mod:`pkmcal.export.gcode.interpreter`), compensates the moves of each chunk together
+(``command_from_physical``, eq. 11), splits every move into the fewest chords within the
+tolerance of the ideal command curve, and writes the lines back with their modes, line
+numbers and checksums; :func:`compensate_file` does the same from file to file, atomically.
+The conventions are those of the package notes (:mod:`pkmcal.export.gcode`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pkmcal.common.atomic import atomic_open
+from pkmcal.compensation import Compensation
+from pkmcal.export.gcode.interpreter import (KIND_MOVE, KIND_PASS, KIND_SET_POSITION, GcodeError, GcodeState,
+                                             ParsedLine, arc_pieces, count_decimals, split_terminator)
+
+__all__ = ["CompensateReport", "compensate_lines", "compensate_file", "DEFAULT_TOLERANCE", "HEADER_TAG"]
+
+DEFAULT_TOLERANCE = 0.005
+"""Default chord tolerance [mm]."""
+
+HEADER_TAG = "; pkmcal compensate:"
+"""First characters of the header comment of a compensated file."""
+
+
+@dataclass
+
+
+class CompensateReport:
+    """What :func:`compensate_lines` / :func:`compensate_file` did.
+
+    Attributes
+    ----------
+    source, output : str
+        Input and output names.
+    map : str
+        Description of the compensation (file name and sha256).
+    tolerance : float
+        Chord tolerance [mm].
+    lines : int
+        Input lines.
+    moves : int
+        Lines that move x, y or z (G0/G1/G2/G3).
+    compensated : int
+        Moves written through the compensation.
+    uncompensated : int
+        Moves passed through unchanged because their target was not fully known.
+    first_uncompensated_line : int or None
+    split : int
+        Moves written as more than one segment.
+    segments : int
+        Move lines written for the compensated moves.
+    arcs : int
+        G2/G3 arcs converted to segments.
+    max_deviation : float
+        Largest chord deviation found at the check points of the written
+        segments, in command space [mm] (an estimate of the true maximum).
+    """
+
+    source: str = "<lines>"
+    output: str | None = None
+    map: str = ""
+    tolerance: float = DEFAULT_TOLERANCE
+    lines: int = 0
+    moves: int = 0
+    compensated: int = 0
+    uncompensated: int = 0
+    first_uncompensated_line: int | None = None
+    split: int = 0
+    segments: int = 0
+    arcs: int = 0
+    max_deviation: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> str:
+        """One line for a terminal."""
+        s = (f"{self.output or '<output>'}: {self.lines} lines, {self.compensated} of {self.moves} moves "
+             f"compensated ({self.split} split, {self.segments} segments written"
+             + (f", {self.arcs} arcs segmented" if self.arcs else "")
+             + f"), max chord deviation {self.max_deviation:.4f} mm (tolerance {self.tolerance:g} mm)")
+        if self.uncompensated:
+            s += (f"; {self.uncompensated} move(s) passed through uncompensated, position unknown "
+                  f"(first at line {self.first_uncompensated_line})")
+        return s
+
+
+# ---------------------------------------------------------------------------
+# Paths and their compensation
+
+
+class _Paths:
+    """Vectorised physical paths p(t), t in [0, 1], of a batch of moves."""
+
+    def __init__(self, start: np.ndarray, end: np.ndarray, arcp: np.ndarray | None, is_arc: np.ndarray):
+        self.a = start
+        self.d = end - start
+        self.is_arc = is_arc
+        self.arcp = arcp                      # (n, 6): cx, cy, r0, r1, th0, dth (rows of lines unused)
+        self.any_arc = bool(is_arc.any())
+
+    def __call__(self, idx: np.ndarray, t: np.ndarray) -> np.ndarray:
+        p = self.a[idx] + t[:, None] * self.d[idx]
+        if self.any_arc:
+            sel = self.is_arc[idx]
+            if sel.any():
+                q = self.arcp[idx[sel]]
+                ts = t[sel]
+                th = q[:, 4] + ts * q[:, 5]
+                r = q[:, 2] + ts * (q[:, 3] - q[:, 2])
+                p[sel, 0] = q[:, 0] + r * np.cos(th)
+                p[sel, 1] = q[:, 1] + r * np.sin(th)
+        return p
+
+
+def _chord_deviation(Ca: np.ndarray, Cb: np.ndarray, Ct: np.ndarray) -> np.ndarray:
+    """Largest distance of points Ct (n, m, 3) from the chords Ca -> Cb (n, 3) [mm]."""
+    u = Cb - Ca
+    L = np.sqrt(np.einsum("ij,ij->i", u, u))
+    w = Ct - Ca[:, None, :]
+    safe = L > 1e-12
+    un = np.where(safe[:, None], u / np.where(safe, L, 1.0)[:, None], 0.0)
+    along = np.einsum("imj,ij->im", w, un)
+    perp = w - along[:, :, None] * un[:, None, :]
+    return np.sqrt(np.einsum("imj,imj->im", perp, perp)).max(axis=1)
+
+
+_QUARTERS = np.array([0.25, 0.5, 0.75])
+
+
+def _refine(paths: _Paths, C0: np.ndarray, C1: np.ndarray, init: np.ndarray, command, tol: float,
+            max_segments: int, lines: np.ndarray, source: str):
+    """Split each path until every chord is within ``tol`` of the compensated curve.
+
+    Parameters
+    ----------
+    paths : _Paths
+        n physical paths.
+    C0, C1 : (n, 3) ndarray
+        Compensated start and end points [mm].
+    init : (n,) ndarray of int
+        Initial number of equal pieces (1 for lines, more for arcs).
+    command : callable
+        (M, 3) physical points -> (M, 3) commands.
+
+    Returns
+    -------
+    move, t, C, dev : ndarray
+        Accepted pieces sorted by move and parameter: move index (K,), end
+        parameter (K,), compensated end point (K, 3), deviation estimate (K,).
+    """
+    n = len(C0)
+    pm, ta, tb, Ca, Cb = _subdivide(paths, np.arange(n), np.zeros(n), np.ones(n), C0, C1, init, command)
+    count = np.bincount(pm, minlength=n)
+    acc = []
+    while pm.size:
+        t = ta[:, None] + (tb - ta)[:, None] * _QUARTERS
+        Ct = command(paths(np.repeat(pm, 3), t.ravel())).reshape(-1, 3, 3)
+        finite = np.isfinite(Ct).all(axis=(1, 2)) & np.isfinite(Cb).all(axis=1)
+        if not finite.all():
+            raise GcodeError(source, int(lines[pm[np.flatnonzero(~finite)[0]]]),
+                             "the compensation gives no finite command along this move: its maps do not "
+                             "cover the path; keep the job inside the region")
+        dev = _chord_deviation(Ca, Cb, Ct)
+        ok = dev <= tol
+        acc.append((pm[ok], tb[ok], Cb[ok], dev[ok]))
+        bad = ~ok
+        if not bad.any():
+            break
+        m = np.clip(np.ceil(np.sqrt(dev[bad] / tol) * 1.15), 2, 64).astype(np.int64)
+        np.add.at(count, pm[bad], m - 1)
+        worst = int(np.argmax(count))
+        if count[worst] > max_segments:
+            raise GcodeError(source, int(lines[worst]),
+                             f"the compensation bends this move so much that it needs more than {max_segments} "
+                             f"segments for a chord deviation of {tol:.3g} mm; check the map (is the move far outside "
+                             "the calibrated region?) or use a larger tolerance")
+        pm, ta, tb, Ca, Cb = _subdivide(paths, pm[bad], ta[bad], tb[bad], Ca[bad], Cb[bad], m, command)
+    move = np.concatenate([a[0] for a in acc])
+    tt = np.concatenate([a[1] for a in acc])
+    order = np.lexsort((tt, move))
+    return (move[order], tt[order], np.concatenate([a[2] for a in acc])[order],
+            np.concatenate([a[3] for a in acc])[order])
+
+
+def _subdivide(paths, pm, ta, tb, Ca, Cb, m, command):
+    """Cut pieces into m[i] equal parts; returns the new pieces with compensated ends."""
+    if (m == 1).all():
+        return pm, ta, tb, Ca, Cb
+    rep = np.repeat(np.arange(len(pm)), m)
+    first = np.repeat(np.cumsum(m) - m, m)
+    j = np.arange(rep.size) - first
+    mm = m[rep]
+    span = (tb - ta)[rep]
+    nta = ta[rep] + span * (j / mm)
+    ntb = np.where(j + 1 == mm, tb[rep], ta[rep] + span * ((j + 1) / mm))
+    inner = j + 1 < mm
+    nCb = Cb[rep].copy()
+    if inner.any():
+        nCb[inner] = command(paths(pm[rep[inner]], ntb[inner]))
+    nCa = np.empty_like(nCb)
+    start = j == 0
+    nCa[start] = Ca[rep[start]]
+    nCa[~start] = nCb[np.flatnonzero(~start) - 1]
+    return pm[rep], nta, ntb, nCa, nCb
+
+
+def _arc_max_radius(cx, cy, r, th0, dth, qx, qy) -> float:
+    """Largest distance from (qx, qy) of an arc of radius <= r [mm]."""
+    dc = math.hypot(cx - qx, cy - qy)
+    if abs(dth) >= math.tau or dc < 1e-12:
+        return dc + r
+    phi = math.atan2(cy - qy, cx - qx)      # direction of the farthest point of the circle
+    s = (phi - th0) % math.tau if dth > 0 else (th0 - phi) % math.tau
+    if s <= abs(dth):
+        return dc + r
+    return -1.0                               # the end points decide
+
+
+# ---------------------------------------------------------------------------
+# The compensator
+
+
+def _describe_compensation(compensation) -> str:
+    to_dict = getattr(compensation, "to_dict", None)
+    if callable(to_dict):
+        try:
+            text = json.dumps(to_dict(), sort_keys=True, allow_nan=False)
+            return f"<in memory> (sha256 of its JSON {hashlib.sha256(text.encode()).hexdigest()})"
+        except (TypeError, ValueError):
+            pass
+    return f"<{type(compensation).__name__} object>"
+
+
+class _Compensator:
+    def __init__(self, compensation, *, tolerance, extrapolate, arcs, home_position, bare_g92, source, header,
+                 map_label, chunk_lines, decimals, max_segments, report):
+        if not callable(getattr(compensation, "command_from_physical", None)):
+            raise TypeError("compensation must have a command_from_physical(targets, extrapolate=...) method "
+                            f"(e.g. a pkmcal.compensation.Compensation), got {type(compensation).__name__}")
+        if isinstance(decimals, bool) or int(decimals) != decimals or not 2 <= decimals <= 8:
+            raise ValueError(f"decimals must be a whole number from 2 to 8, got {decimals!r}")
+        try:
+            tol = float(tolerance)
+        except (TypeError, ValueError):
+            raise ValueError(f"tolerance must be a number [mm], got {tolerance!r}") from None
+        resolution = 10.0 ** -int(decimals)
+        if not (math.isfinite(tol) and tol >= 2 * resolution):
+            raise ValueError(f"tolerance must be a finite number >= {2 * resolution:g} mm (twice the output "
+                             f"resolution with {decimals} decimals), got {tolerance!r}")
+        if int(chunk_lines) < 1 or int(max_segments) < 1:
+            raise ValueError("chunk_lines and max_segments must be >= 1")
+        self.comp = compensation
+        self.tol = tol
+        self.extrapolate = bool(extrapolate)
+        self.region = getattr(compensation, "region", None)
+        self.state = GcodeState(source=source, home_position=home_position, bare_g92=bare_g92, arcs=arcs)
+        self.source = str(source)
+        self.header = header
+        self.map_label = map_label if map_label is not None else _describe_compensation(compensation)
+        self.arcs = arcs
+        self.chunk_lines = int(chunk_lines)
+        self.dec = int(decimals)
+        self.scale = 10.0 ** self.dec
+        self.max_segments = int(max_segments)
+        # The chords are checked against a tighter target than the tolerance:
+        # the written coordinates are rounded (up to sqrt(3)/2 units of the
+        # last decimal), and the physical path is the command path through
+        # the machine, whose Jacobian differs from the identity by the
+        # gradient of the deviation maps (a few percent).
+        self.target = (tol - 0.5 * math.sqrt(3.0) * resolution) * 0.95
+        self.rep = report if report is not None else CompensateReport()
+        self.rep.source, self.rep.map, self.rep.tolerance = self.source, self.map_label, tol
+        self.start_ok = False                 # the controller is at the compensated current position
+        self.prevC = None                     # that compensated position (3,) [mm]
+        # Controller side, in units of 10^-decimals mm: its commanded machine
+        # position (None if unknown) and its G92 offset.
+        self.km = [None, None, None]
+        self.oc = [0, 0, 0]
+        self.shift = 0                        # added line numbers
+
+    # -- commands -------------------------------------------------------------
+
+    def _command(self, pts: np.ndarray) -> np.ndarray:
+        if self.region is not None:
+            return np.asarray(self.comp.command_from_physical(pts, extrapolate=True), dtype=float)
+        try:
+            return np.asarray(self.comp.command_from_physical(pts, extrapolate=self.extrapolate), dtype=float)
+        except ValueError as exc:
+            raise GcodeError(self.source, None, f"the compensation refused a target: {exc}") from None
+
+    def _check_region(self, mv) -> None:
+        reg = self.region
+        if reg is None or self.extrapolate:
+            return
+        qx, qy = reg.center
+        lim = reg.radius + 1e-9
+        x, y, z = mv.end
+        if math.hypot(x - qx, y - qy) > lim:
+            where = f"(x={x:.4f}, y={y:.4f}, z={z:.4f}) mm"
+        elif mv.arc and mv.arcp is not None:
+            cx, cy, r0, r1, th0, dth = mv.arcp
+            if _arc_max_radius(cx, cy, max(r0, r1), th0, dth, qx, qy) <= lim:
+                return
+            where = f"an arc about (x={cx:.4f}, y={cy:.4f}) of radius {r0:.4f} mm that leaves it"
+        else:
+            return
+        raise GcodeError(self.source, mv.line,
+                         f"move target {where} is outside the calibrated region ({reg}); the compensation "
+                         "there would be extrapolated: keep the job inside the region, or allow it with "
+                         "extrapolate=True (--extrapolate)")
+
+    # -- streaming --------------------------------------------------------------
+
+    def run(self, lines: Iterable[str]) -> Iterator[list[str]]:
+        chunk: list = []
+        moves: list = []
+        no = 0
+        st = self.state
+        rep = self.rep
+        first = True
+        for text in lines:
+            no += 1
+            if first:
+                first = False
+                head = self._header_lines(text)
+                if head is not None:
+                    lead, text = head
+                    chunk.extend(lead)
+            kind, rec, extra = st.parse(no, text)
+            if kind == KIND_PASS:
+                m110 = extra is not None and extra[0] == "M110"
+                if rec is None and not m110:
+                    if text[:1] == ";" and text.startswith(HEADER_TAG):
+                        raise GcodeError(self.source, no, "this file was already compensated by pkmcal; "
+                                                          "compensate the original job instead")
+                    chunk.append(text)
+                else:
+                    # M110 sets the firmware's line counter: numbering restarts there.
+                    chunk.append((5, rec if rec is not None else text, m110))
+            elif kind == KIND_MOVE:
+                self._pass1_move(no, rec, extra, chunk, moves)
+            elif kind == KIND_SET_POSITION:
+                # G92 never moves the tool, so start_ok is unchanged: a
+                # declaration (G92 on an unknown axis) only happens while no
+                # compensated move has been made since the position was lost.
+                chunk.append((3, rec, extra))
+            else:
+                self.start_ok = False
+                chunk.append((4, rec, extra))
+            if no % self.chunk_lines == 0:
+                yield self._flush(chunk, moves)
+                chunk, moves = [], []
+        rep.lines = no
+        if first and self.header:
+            chunk.extend(self._header_text("\n"))
+        yield self._flush(chunk, moves)
+
+    def _header_text(self, term: str) -> list[str]:
+        return [(f"{HEADER_TAG} moves rewritten through {self.map_label}, tolerance {self.tol:g} mm, "
+                 f"arcs {self.arcs}, extrapolate {'on' if self.extrapolate else 'off'}{term}"),
+                ("; pkmcal: coordinates are compensated commands for physical targets (eq. 11); "
+                 f"do not compensate this file again{term}")]
+
+    def _header_lines(self, text):
+        if not self.header:
+            return None
+        body, term = split_terminator(text)
+        term = term or ""
+        bom = ""
+        if body.startswith("\ufeff"):
+            bom, body = "\ufeff", body[1:]
+            text = text[1:]
+        head = self._header_text(term if term else "")
+        if bom:
+            head[0] = bom + head[0]
+        if body.strip() == "%":
+            return [text] + head, ""
+        return head, text
+
+    def _pass1_move(self, no, rec, mv, chunk, moves):
+        rep = self.rep
+        if mv.given == 0 and not mv.arc:
+            # Only E and/or F: the tool stays where it is, so the line is unchanged.
+            chunk.append(rec.text if rec.n is None else (5, rec, False))
+            return
+        rep.moves += 1
+        if not mv.known:
+            rep.uncompensated += 1
+            if rep.first_uncompensated_line is None:
+                rep.first_uncompensated_line = no
+            self.start_ok = False
+            chunk.append((2, rec, mv))
+            return
+        self._check_region(mv)
+        chunk.append((1, rec, len(moves)))
+        moves.append((mv, self.start_ok))
+        self.start_ok = True
+        if mv.arc:
+            rep.arcs += 1
+
+    # -- batch compensation and pass 2 -----------------------------------------------
+
+    def _flush(self, chunk, moves) -> list[str]:
+        pieces = self._compensate_moves(moves) if moves else None
+        return self._pass2(chunk, moves, pieces)
+
+    def _compensate_moves(self, moves):
+        n = len(moves)
+        end = np.array([mv.end for mv, _ in moves], dtype=float)
+        C1 = self._command(end)
+        finite = np.isfinite(C1).all(axis=1)
+        if not finite.all():
+            i = int(np.flatnonzero(~finite)[0])
+            x, y, z = moves[i][0].end
+            raise GcodeError(self.source, moves[i][0].line,
+                             f"the compensation gives no finite command for the target (x={x:.4f}, y={y:.4f}, "
+                             f"z={z:.4f}) mm: its maps do not cover that point; keep the job inside the region")
+        ok = np.array([s for _, s in moves], dtype=bool)
+        is_arc = np.array([mv.arc != 0 for mv, _ in moves], dtype=bool)
+        # Start of a move at a compensated point: the previous compensated end.
+        C0 = np.empty_like(C1)
+        C0[1:] = C1[:-1]
+        C0[0] = self.prevC if self.prevC is not None else C1[0]
+        self.prevC = C1[-1].copy()
+        # Arcs that start where the controller is not yet compensated are still
+        # followed from their compensated start point.
+        fresh = is_arc & ~ok
+        start = np.array([mv.start for mv, _ in moves], dtype=float)
+        if fresh.any():
+            C0[fresh] = self._command(start[fresh])
+        sel = np.flatnonzero(ok | is_arc)
+        out_t = [None] * n
+        if sel.size:
+            arcp = np.zeros((n, 6))
+            if is_arc.any():
+                for i in np.flatnonzero(is_arc):
+                    arcp[i] = moves[i][0].arcp
+            paths = _Paths(start[sel], end[sel], arcp[sel], is_arc[sel])
+            init = np.ones(sel.size, dtype=np.int64)
+            arc_sel = is_arc[sel]
+            if arc_sel.any():
+                init[arc_sel] = arc_pieces(arcp[sel][arc_sel], self.tol)
+            lines = np.array([moves[i][0].line for i in sel])
+            mi, tt, CC, dev = _refine(paths, C0[sel], C1[sel], init, self._command, self.target,
+                                      self.max_segments, lines, self.source)
+            if dev.size:
+                self.rep.max_deviation = max(self.rep.max_deviation, float(dev.max()))
+            counts = np.bincount(mi, minlength=sel.size)
+            bounds = np.concatenate([[0], np.cumsum(counts)])
+            ints = np.rint(CC * self.scale).astype(np.int64).tolist()
+            tl = tt.tolist()
+            for q, i in enumerate(sel.tolist()):
+                a, b = bounds[q], bounds[q + 1]
+                out_t[i] = (tl[a:b], ints[a:b])
+        one = np.rint(C1 * self.scale).astype(np.int64).tolist()
+        for i in range(n):
+            if out_t[i] is None:
+                out_t[i] = ([1.0], [one[i]])
+        return out_t
+
+    def _renumber(self, rec: ParsedLine, body: str | None = None, comment: str | None = None) -> str:
+        n = rec.n + self.shift
+        return rec.numbered(rec.code if body is None else body, n, comment)
+
+    def _pass2(self, chunk, moves, pieces) -> list[str]:
+        out: list[str] = []
+        app = out.append
+        km, oc = self.km, self.oc
+        scale = self.scale
+        for item in chunk:
+            if item.__class__ is str:
+                app(item)
+                continue
+            kind, rec = item[0], item[1]
+            if kind == 1:
+                mv, _ = moves[item[2]]
+                ts, pts = pieces[item[2]]
+                self._emit(out, rec, mv, ts, pts)
+                continue
+            if kind == 5:
+                if rec.__class__ is str:
+                    app(rec)
+                else:
+                    app(rec.text if self.shift == 0 else self._renumber(rec))
+                if item[2]:
+                    self.shift = 0
+                continue
+            if kind == 2:
+                mv = item[2]
+                for k in range(3):
+                    v = mv.vals[k]
+                    if v is None:
+                        continue
+                    vi = round(v * scale)
+                    if mv.rel:
+                        km[k] = None if km[k] is None else km[k] + vi
+                    else:
+                        km[k] = vi + oc[k]
+                missing = " ".join(a for k, a in enumerate("XYZ") if mv.end[k] != mv.end[k]) or "X Y"
+                note = f"; pkmcal: not compensated, position of {missing} not known yet"
+                if rec.n is None:
+                    body, term = split_terminator(rec.text)
+                    app(f"{body} {note}{term}")
+                else:
+                    comment = (rec.comment + " " + note) if rec.comment else note
+                    app(self._renumber(rec, comment=comment))
+                continue
+            if kind == 3:
+                vals = item[2]
+                if vals == "reset":
+                    for k in range(3):
+                        oc[k] = 0
+                else:
+                    for k in range(3):
+                        v = vals[k]
+                        if v is None:
+                            continue
+                        vi = round(v * scale)
+                        if km[k] is not None:
+                            oc[k] = km[k] - vi
+                        else:
+                            km[k] = vi + oc[k]
+            elif kind == 4:
+                home = item[2]
+                if home:
+                    oc[0] = oc[1] = oc[2] = 0
+                    hp = self.state.home_position
+                    km[:] = [round(v * scale) for v in hp] if hp else [None, None, None]
+                else:
+                    km[:] = [None, None, None]
+            app(rec.text if rec.n is None or self.shift == 0 else self._renumber(rec))
+        return out
+
+    def _fmt(self, v: int) -> str:
+        return repr(v / self.scale)
+
+    def _emit(self, out, rec, mv, ts, pts):
+        """Write one compensated move as len(pts) lines."""
+        km, oc = self.km, self.oc
+        k = len(pts)
+        rep = self.rep
+        rep.compensated += 1
+        rep.segments += k
+        if k > 1:
+            rep.split += 1
+        g = "G0" if mv.rapid else "G1"
+        given = mv.given if not mv.arc else (mv.given | 3)
+        rel = mv.rel
+        fmt = self._fmt
+        # E words of the pieces.
+        e_words = None
+        if mv.e_tok is not None:
+            if k == 1:
+                e_words = ["E" + mv.e_tok]
+            else:
+                d = max(count_decimals(mv.e_tok), 5)
+                s = 10 ** d
+                if mv.e_rel:
+                    tot = round(float(mv.e_tok) * s)
+                    cum = [round(tot * t) for t in ts[:-1]] + [tot]
+                    prev = 0
+                    e_words = []
+                    for c in cum:
+                        e_words.append("E" + repr((c - prev) / s) if c != prev else "")
+                        prev = c
+                else:
+                    e0, de = mv.e_start, mv.e_end - mv.e_start
+                    e_words = ["E" + repr(round((e0 + de * t) * s) / s) for t in ts[:-1]] + ["E" + mv.e_tok]
+        lines = []
+        if mv.prefix:
+            lines.append(mv.prefix)
+        for j in range(k):
+            p = pts[j]
+            words = [g]
+            for a in range(3):
+                target = p[a]
+                cur = km[a]
+                if rel:
+                    if cur is None:
+                        raise GcodeError(self.source, mv.line, "internal error: relative move from an unknown "
+                                                               "controller position")
+                    dv = target - cur
+                    if dv != 0 or given >> a & 1:
+                        words.append("XYZ"[a] + fmt(dv))
+                elif target != cur or given >> a & 1:
+                    words.append("XYZ"[a] + fmt(target - oc[a]))
+                km[a] = target
+            if e_words is not None and e_words[j]:
+                words.append(e_words[j])
+            if j == 0 and mv.f_tok is not None:
+                words.append("F" + mv.f_tok)
+            if mv.extras:
+                words.append(mv.extras)
+            lines.append(" ".join(words))
+        term = rec.term
+        if rec.n is None:
+            if rec.comment:
+                lines[0] += " " + rec.comment
+            out.extend(line + term for line in lines)
+        else:
+            for j, body in enumerate(lines):
+                out.append(rec.numbered(body, rec.n + self.shift + j, rec.comment if j == 0 else ""))
+            self.shift += len(lines) - 1
+
+
+# ---------------------------------------------------------------------------
+# Public functions
+
+
+def compensate_lines(lines: Iterable[str], compensation, *, tolerance: float = DEFAULT_TOLERANCE,
+                     extrapolate: bool = False, arcs: str = "segment", home_position=None,
+                     bare_g92: str = "refuse", source: str = "<lines>", header: bool = True,
+                     map_label: str | None = None, report: CompensateReport | None = None,
+                     chunk_lines: int = 50_000, decimals: int = 4, max_segments: int = 100_000) -> Iterator[str]:
+    """Rewrite the moves of a G-code program through a compensation.
+
+    Parameters
+    ----------
+    lines : iterable of str
+        The program, one line per item, with or without line terminators
+        (each output line keeps the terminator of the input line it comes from).
+    compensation : Compensation or duck-typed object
+        Anything with ``command_from_physical(targets (N, 3), extrapolate=...)
+        -> (N, 3)`` [mm] and optionally a ``region`` (a
+        :class:`~pkmcal.compensation.Region`), e.g. the simulator's
+        ``OracleCompensation``.
+    tolerance : float
+        Largest distance [mm] of a written chord from the ideal command curve
+        C(p(t)), at least the output resolution ``10**-decimals``.
+    extrapolate : bool
+        Allow targets outside ``compensation.region``.
+    arcs : {"segment", "refuse"}
+        Turn G2/G3 into compensated G1 segments, or refuse them.
+    home_position : (3,) floats or None
+        Machine position after G28 [mm]; None: unknown (see the module notes).
+    bare_g92 : {"refuse", "zero", "ignore"}
+        Meaning of a G92 without axes.
+    source : str
+        Name of the input in error messages.
+    header : bool
+        Start the output with the ``; pkmcal compensate:`` header comment.
+    map_label : str, optional
+        Description of the map for the header (default: from ``to_dict``).
+    report : CompensateReport, optional
+        Filled in as the output is consumed.
+    chunk_lines : int
+        Lines compensated together.
+    decimals : int
+        Decimals of the written coordinates (4: 0.1 um).
+    max_segments : int
+        Refuse a move that needs more segments than this.
+
+    Yields
+    ------
+    line : str
+
+    Raises
+    ------
+    GcodeError
+        (a ValueError) naming the line, for the inputs listed in the module notes.
+    """
+    comp = _Compensator(compensation, tolerance=tolerance, extrapolate=extrapolate, arcs=arcs,
+                        home_position=home_position, bare_g92=bare_g92, source=source, header=header,
+                        map_label=map_label, chunk_lines=chunk_lines, decimals=decimals,
+                        max_segments=max_segments, report=report)
+    return _flatten(comp.run(lines))
+
+
+def _flatten(blocks) -> Iterator[str]:
+    for block in blocks:
+        yield from block
+
+
+def _make_compensator(compensation, report, *, tolerance=DEFAULT_TOLERANCE, extrapolate=False, arcs="segment",
+                      home_position=None, bare_g92="refuse", source="<lines>", header=True, map_label=None,
+                      chunk_lines=50_000, decimals=4, max_segments=100_000) -> _Compensator:
+    return _Compensator(compensation, tolerance=tolerance, extrapolate=extrapolate, arcs=arcs,
+                        home_position=home_position, bare_g92=bare_g92, source=source, header=header,
+                        map_label=map_label, chunk_lines=chunk_lines, decimals=decimals,
+                        max_segments=max_segments, report=report)
+
+
+def _read_lines(fh, path: str) -> Iterator[str]:
+    """Lines of a binary file handle as str, refusing NUL bytes and invalid UTF-8."""
+    offset = 0
+    for no, raw in enumerate(fh, start=1):
+        if b"\x00" in raw:
+            off = offset + raw.index(b"\x00")
+            raise GcodeError(path, no, f"NUL byte at byte offset {off}: this is not a text G-code file "
+                                       "(binary G-code such as .bgcode must be converted to text first)",
+                             offset=off)
+        try:
+            yield raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            off = offset + exc.start
+            raise GcodeError(path, no, f"invalid UTF-8 at byte offset {off} (byte 0x{raw[exc.start]:02x}): "
+                                       "this is not a text G-code file, or it uses another encoding; save it "
+                                       "as UTF-8 or ASCII", offset=off) from None
+        offset += len(raw)
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if b.exists() and os.path.samefile(a, b):
+            return True
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def compensate_file(src, dst, compensation, **kwargs) -> CompensateReport:
+    """Compensate a G-code file into a new file, atomically.
+
+    Parameters
+    ----------
+    src : str or os.PathLike
+        The job (text G-code, UTF-8 or ASCII). Never modified.
+    dst : str or os.PathLike
+        Output file; must not be ``src``. Written through a temporary file, so
+        an error leaves no output (and an existing ``dst`` unchanged).
+    compensation : Compensation, duck-typed object, or path
+        A path is read with :meth:`pkmcal.compensation.Compensation.load` and
+        named in the header with its sha256.
+    **kwargs
+        As for :func:`compensate_lines` (tolerance, extrapolate, arcs, ...).
+
+    Returns
+    -------
+    report : CompensateReport
+    """
+    src, dst = Path(src), Path(dst)
+    if _same_file(src, dst):
+        raise GcodeError(src, None, "the output is the input file; write the compensated job to another file "
+                                    "(e.g. -o job.compensated.gcode): the input is never modified")
+    if not src.is_file():
+        if not src.exists():
+            raise FileNotFoundError(f"{src}: no such G-code file")
+        raise GcodeError(src, None, "not a regular file")
+    if isinstance(compensation, (str, os.PathLike)):
+        map_path = Path(compensation)
+        raw = map_path.read_bytes()
+        kwargs.setdefault("map_label", f"{map_path.name} (sha256 {hashlib.sha256(raw).hexdigest()})")
+        compensation = Compensation.load(map_path)
+    report = kwargs.pop("report", None) or CompensateReport()
+    report.output = str(dst)
+    kwargs.setdefault("source", str(src))
+    comp = _make_compensator(compensation, report, **kwargs)
+    with open(src, "rb") as fin, atomic_open(dst) as fout:
+        for block in comp.run(_read_lines(fin, str(src))):
+            fout.write("".join(block).encode("utf-8"))
+    return report
