@@ -39,6 +39,7 @@ MOVED_MODULES = {
     "pkmcal.recordings": "pkmcal.workflow.recordings",
     "pkmcal.engraving": "pkmcal.workflow.engraving",
     "pkmcal.gcode": "pkmcal.export.gcode",
+    "pkmcal.drivers.gcode": "pkmcal.drivers.controller",
     "pkmcal.firmware": "pkmcal.export.firmware",
     "pkmcal.plots": "pkmcal.export.plots",
     "pkmcal.table2": "pkmcal.export.table2",

@@ -213,7 +213,7 @@ def test_notebook_02_over_emulated_devices_of_the_example_rig_file(work):
     """marlin_delta.toml as written, its ports replaced by an emulated Marlin and Digimatic."""
     from pkmcal.drivers import EmulatedDigimatic, open_rig
     from pkmcal.drivers.emulated import EmulatedFirmware
-    from pkmcal.drivers.gcode import GcodeController
+    from pkmcal.drivers.controller import GcodeController
     from pkmcal.sim import SimWorld
     from pkmcal.sim.camera import camera_for_world
 

@@ -15,7 +15,7 @@ from pkmcal.drivers.base import (Camera, Clock, CompensatedMachine, DeviceError,
 from pkmcal.drivers.camera import OpenCVCamera, Picamera2Camera, list_cameras, list_serial_ports
 from pkmcal.drivers.digimatic import DigimaticIndicator, EmulatedDigimatic
 from pkmcal.drivers.emulated import EmulatedFirmware, FakeMoonraker
-from pkmcal.drivers.gcode import FirmwareError, GcodeController
+from pkmcal.drivers.controller import FirmwareError, GcodeController
 from pkmcal.drivers.moonraker import MoonrakerController
 from pkmcal.drivers.rig import HardwareRig, RigConfig, RigFileError, is_rig_file, load_rig_file
 from pkmcal.drivers.safety import CorrectionError, Envelope, EnvelopeError, SafeCompensatedMachine, check_compensation

@@ -9,7 +9,7 @@ and an emergency parser that acts on ``M112`` as soon as it arrives.
 
 Behind it sits a position, or a whole :class:`pkmcal.sim.SimWorld`: moves go
 to ``world.move``, ``M400`` settles it, outputs land in ``world.outputs``, so
-a complete procedure runs over :class:`~pkmcal.drivers.gcode.GcodeController`
+a complete procedure runs over :class:`~pkmcal.drivers.controller.GcodeController`
 and the simulated indicator and camera of the same world see the result.
 
 It serves a pseudo-terminal (:meth:`EmulatedFirmware.serve_pty`, open the
@@ -40,7 +40,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from pkmcal.drivers.gcode import _PLACEHOLDERS, checksum, get_dialect, parse_outputs, template_regex
+from pkmcal.drivers.controller import _PLACEHOLDERS, checksum, get_dialect, parse_outputs, template_regex
 
 __all__ = ["EmulatedFirmware", "Faults", "FakeMoonraker"]
 
@@ -101,7 +101,7 @@ class EmulatedFirmware:
     faults : Faults, optional
     outputs : dict, optional
         The same output settings as the controller's (see
-        :func:`pkmcal.drivers.gcode.parse_outputs`), so that pins map to the
+        :func:`pkmcal.drivers.controller.parse_outputs`), so that pins map to the
         output names ``world.outputs`` uses.
     time_scale : float
         Real seconds per second of motion (0: motion is instantaneous). With

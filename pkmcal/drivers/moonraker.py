@@ -26,7 +26,7 @@ from http.client import HTTPException
 import numpy as np
 
 from pkmcal.drivers.base import DeviceError
-from pkmcal.drivers.gcode import _HALT_RE, FirmwareError, _GcodeMachine
+from pkmcal.drivers.controller import _HALT_RE, FirmwareError, _GcodeMachine
 from pkmcal.drivers.safety import Envelope
 
 __all__ = ["MoonrakerTransport", "MoonrakerController"]
@@ -171,9 +171,9 @@ class MoonrakerController(_GcodeMachine):
         Time limits of an ordinary request and of ``G1``/``G28``/``M400`` [s].
     outputs : dict, optional
         Klipper ``[output_pin NAME]`` names (``{"laser": "laser", "leds": "leds"}``)
-        or ``"M3"`` (needs M3/M5 macros), see :func:`~pkmcal.drivers.gcode.parse_outputs`.
+        or ``"M3"`` (needs M3/M5 macros), see :func:`~pkmcal.drivers.controller.parse_outputs`.
     feed, decimals, settle :
-        As :class:`~pkmcal.drivers.gcode.GcodeController`.
+        As :class:`~pkmcal.drivers.controller.GcodeController`.
     api_key : str, optional
     connect : bool
         Check that Klipper is ready and run the connect sequence (``G21``,

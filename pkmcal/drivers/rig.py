@@ -358,7 +358,7 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
                                f"number or a table, got {value!r}")
     if "outputs" in m:
         try:
-            from pkmcal.drivers.gcode import parse_outputs
+            from pkmcal.drivers.controller import parse_outputs
         except ImportError:  # pragma: no cover - the G-code driver is part of the package
             parse_outputs = None
         if parse_outputs is not None:
@@ -535,7 +535,7 @@ def _open_machine(m: dict, env, transport):
             kw["api_key"] = m["api_key"]
         # a string overrides the URL; an object is an open MoonrakerTransport
         return MoonrakerController(m["url"] if transport is None else transport, envelope=env, **kw)
-    from pkmcal.drivers.gcode import GcodeController
+    from pkmcal.drivers.controller import GcodeController
 
     for k in ("line_numbers", "max_resends", "boot_wait"):
         if k in m:

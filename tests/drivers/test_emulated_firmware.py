@@ -12,7 +12,7 @@ import serial
 
 from pkmcal.drivers import Rig, SimClock, SimIndicator, SimMachine
 from pkmcal.drivers.emulated import EmulatedFirmware, FakeMoonraker, Faults
-from pkmcal.drivers.gcode import GcodeController, parse_position
+from pkmcal.drivers.controller import GcodeController, parse_position
 from pkmcal.drivers.safety import Envelope
 from pkmcal.workflow.procedures import XYScanSettings, ZScanSettings, run_xy_scan, run_z_scan
 from pkmcal.session import Session

@@ -25,7 +25,7 @@ import pytest
 
 from pkmcal.drivers import DeviceError, EmulatedDigimatic, IndicatorError, open_rig
 from pkmcal.drivers.emulated import EmulatedFirmware
-from pkmcal.drivers.gcode import FirmwareError
+from pkmcal.drivers.controller import FirmwareError
 from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan, xy_plan, z_plan
 from pkmcal.session import Session
 from pkmcal.sim import SimWorld

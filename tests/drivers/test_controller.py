@@ -1,8 +1,10 @@
-"""Tests of pkmcal.drivers.gcode and .moonraker: exact bytes, replies, faults, emergency stop, envelope."""
+"""Tests of pkmcal.drivers.controller and .moonraker: exact bytes, replies, faults, emergency stop, envelope."""
 
+import importlib
 import os
 import re
 import signal
+import sys
 import threading
 import time
 
@@ -11,8 +13,9 @@ import pytest
 import serial
 
 from pkmcal.drivers import CompensatedMachine, DeviceError, Machine
+from pkmcal.drivers import controller
+from pkmcal.drivers.controller import FirmwareError, GcodeController, parse_outputs, parse_position
 from pkmcal.drivers.emulated import EmulatedFirmware, FakeMoonraker
-from pkmcal.drivers.gcode import FirmwareError, GcodeController, parse_outputs, parse_position
 from pkmcal.drivers.moonraker import MoonrakerController, MoonrakerTransport
 from pkmcal.drivers.safety import CorrectionError, Envelope, EnvelopeError, SafeCompensatedMachine
 
@@ -681,3 +684,10 @@ class socket_port:
 
     def __exit__(self, *exc):
         self.s.close()
+
+
+def test_the_old_module_path_still_works_with_a_deprecation_warning(monkeypatch):
+    monkeypatch.delitem(sys.modules, "pkmcal.drivers.gcode", raising=False)
+    with pytest.warns(DeprecationWarning, match="pkmcal.drivers.gcode has moved to pkmcal.drivers.controller"):
+        old = importlib.import_module("pkmcal.drivers.gcode")
+    assert old is controller and old.GcodeController is GcodeController
