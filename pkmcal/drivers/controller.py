@@ -43,12 +43,13 @@ from functools import reduce
 
 import numpy as np
 
+from pkmcal.common.checks import non_negative, positive
 from pkmcal.drivers.base import DeviceError
 from pkmcal.drivers.safety import Envelope
 
-__all__ = ["GcodeController", "FirmwareError", "Dialect", "DIALECTS", "get_dialect", "OutputSpec",
+__all__ = ["GcodeController", "GcodeMachine", "FirmwareError", "Dialect", "DIALECTS", "get_dialect", "OutputSpec",
            "parse_outputs", "output_command", "template_regex", "checksum", "numbered_line", "parse_position",
-           "format_number"]
+           "format_number", "PLACEHOLDERS", "HALT_RE"]
 
 _POLL = 0.05          # transport read timeout [s]: how often a wait checks its deadline
 _HISTORY = 64         # numbered lines kept for resend requests
@@ -186,7 +187,9 @@ class OutputSpec:
     s_max: float = 255.0
 
 
-_PLACEHOLDERS = {"value": 1.0, "pwm": 255.0, "percent": 100.0}
+PLACEHOLDERS = {"value": 1.0, "pwm": 255.0, "percent": 100.0}
+"""Placeholders of an output template and the value each takes at full power: ``{value}`` 0..1,
+``{pwm}`` 0..255, ``{percent}`` 0..100 (an output at ``v`` in 0..1 writes ``v * PLACEHOLDERS[name]``)."""
 
 
 def _is_template(spec) -> bool:
@@ -196,7 +199,7 @@ def _is_template(spec) -> bool:
 def _check_template(where: str, text: str) -> str:
     text = text.strip()
     names = re.findall(r"\{(\w*)\}", text)
-    if (not names or any(n not in _PLACEHOLDERS for n in names) or text.count("{") != len(names)
+    if (not names or any(n not in PLACEHOLDERS for n in names) or text.count("{") != len(names)
             or text.count("}") != len(names) or "\n" in text or ";" in text or not text.isascii()):
         raise ValueError(f"{where}: a G-code template must be one line holding {{value}} (0..1), {{pwm}} (0..255) "
                          f"or {{percent}} (0..100), e.g. \"M106 P1 S{{pwm}}\"; got {text!r}")
@@ -256,10 +259,8 @@ def parse_outputs(dialect, outputs: dict | None) -> dict[str, OutputSpec]:
             specs[name] = OutputSpec(name, "template", pin=_check_template(where, spec))
             continue
         if _is_spindle(spec):
-            s_max = float(spec.get("s_max", 255.0)) if isinstance(spec, dict) else 255.0
-            if not (np.isfinite(s_max) and s_max > 0):
-                raise ValueError(f"{where}: s_max must be a positive number (the M3 S value of full power), "
-                                 f"got {s_max!r}")
+            s_max = positive(spec.get("s_max", 255.0) if isinstance(spec, dict) else 255.0, "s_max", where,
+                             hint="the M3 S value of full power")
             specs[name] = OutputSpec(name, "spindle", s_max=s_max)
             continue
         pin = spec.get("pin") if isinstance(spec, dict) else spec
@@ -320,7 +321,10 @@ def output_command(dialect, spec: OutputSpec, value: float) -> str:
 
 _RESEND_RE = re.compile(r"^(?:resend|rs)\b\s*:?\s*N?:?\s*(\d+)", re.IGNORECASE)
 _RESEND_ERROR_RE = re.compile(r"checksum|line number|last line", re.IGNORECASE)
-_HALT_RE = re.compile(r"halted|kill\(\)|killed|shutdown|emergency stop|system stopped|not ready", re.IGNORECASE)
+HALT_RE = re.compile(r"halted|kill\(\)|killed|shutdown|emergency stop|system stopped|not ready", re.IGNORECASE)
+"""Words of a firmware message that says it has stopped (Marlin ``Printer halted``/``kill()``,
+RepRapFirmware ``emergency stop``, Klipper ``Shutdown``/``not ready``): search an error line with it;
+a match means the firmware must be reset before the machine moves again."""
 _BUSY_RE = re.compile(r"^(?:echo:\s*)?busy\s*:", re.IGNORECASE)
 _TEMP_RE = re.compile(r"^(?:T\d?|B|C|P|A):\s*-?\d", re.IGNORECASE)
 _KLIPPER_STATE_RE = re.compile(r"^//\s*Klipper state:\s*(.*)$", re.IGNORECASE)
@@ -338,28 +342,54 @@ def _fmt_point(p) -> str:
 
 # ---------------------------------------------------------------------------- common Machine logic
 
-class _GcodeMachine:
-    """What GcodeController and MoonrakerController share: the Machine methods in G-code.
+class GcodeMachine:
+    """The :class:`~pkmcal.drivers.Machine` Protocol in G-code, whatever carries the lines.
 
-    Subclasses implement ``_run(command, timeout) -> list[str]`` (the reply's
-    information lines), ``emergency_stop()`` and ``_on_interrupt()``.
+    What :class:`GcodeController` (a byte stream) and
+    :class:`~pkmcal.drivers.moonraker.MoonrakerController` (HTTP) share: homing, moves checked
+    against the envelope, ``M400`` stops, outputs, faults that refuse further commands, and the
+    emergency stop on a ``KeyboardInterrupt`` while the machine may move.
+
+    Parameters
+    ----------
+    dialect : {"marlin", "reprap", "klipper"} or Dialect
+    envelope : Envelope
+        The machine's safe limits; every move is checked before it is sent.
+    timeout, move_timeout : float
+        Longest wait for an ordinary command, and for ``G1``, ``G28``, ``M400`` and ``G4`` [s].
+    outputs : dict or None
+        ``{"laser": spec, "leds": spec}``, see :func:`parse_outputs`.
+    feed : float
+        Speed of moves without an explicit speed [mm/s].
+    decimals : int
+        Decimals of the coordinates sent (0 to 6; 3: 1 µm).
+    settle : float
+        Dwell after ``M400`` in :meth:`wait_until_stopped` [s].
+
+    Notes
+    -----
+    A subclass sets ``_where`` (the port or address) and ``_who`` (how messages name the
+    controller), and implements ``_run(command, timeout) -> list[str]`` (send one line, wait for
+    its acknowledgement, return the reply's information lines), ``query_position()``,
+    ``emergency_stop(reason)`` and ``_on_interrupt(command)`` (what an interrupted wait leaves
+    behind). It may override ``_release()`` to free its transport when closed. Its ``connect()``
+    uses ``_call`` and ``_connect_outputs``.
     """
 
-    def _setup(self, dialect, envelope, timeout, move_timeout, outputs, feed, decimals, settle):
+    def __init__(self, dialect, envelope: Envelope, timeout: float, move_timeout: float, outputs: dict | None,
+                 feed: float, decimals: int, settle: float):
         self.dialect = get_dialect(dialect)
         if not isinstance(envelope, Envelope):
             raise TypeError("envelope must be a pkmcal.drivers.safety.Envelope(radius, z_min, z_max) with the "
                             f"machine's safe limits, got {type(envelope).__name__}")
         self.envelope = envelope
-        self.timeout = _positive(timeout, "timeout")
-        self.move_timeout = _positive(move_timeout, "move_timeout")
-        self.feed = _positive(feed, "feed")
+        self.timeout = positive(timeout, "timeout", unit="s")
+        self.move_timeout = positive(move_timeout, "move_timeout", unit="s")
+        self.feed = positive(feed, "feed", unit="mm/s")
         self.decimals = int(decimals)
         if not 0 <= self.decimals <= 6:
             raise ValueError(f"decimals must be between 0 and 6, got {decimals!r}")
-        self.settle = float(settle)
-        if not (np.isfinite(self.settle) and self.settle >= 0):
-            raise ValueError(f"settle must be a non-negative time [s], got {settle!r}")
+        self.settle = non_negative(settle, "settle", unit="s", hint="a dwell after each stop")
         self.outputs = parse_outputs(self.dialect, outputs)
         self.output_values: dict[str, float] = {}
         self._position: np.ndarray | None = None
@@ -389,7 +419,7 @@ class _GcodeMachine:
             raise ValueError(f"move target must be a position (x, y, z) [mm], got {commanded!r}") from None
         cmd = np.round(p, self.decimals) + 0.0
         self.envelope.check(cmd, what="move to")
-        f = self.feed if speed is None else _positive(speed, "speed")
+        f = self.feed if speed is None else positive(speed, "speed", unit="mm/s")
         line = (f"G1 X{_coord(cmd[0], self.decimals)} Y{_coord(cmd[1], self.decimals)} "
                 f"Z{_coord(cmd[2], self.decimals)} F{format_number(f * 60.0, 1)}")
         self._call(line, motion=True)
@@ -460,6 +490,19 @@ class _GcodeMachine:
                 except (DeviceError, ValueError):
                     return
 
+    def close(self) -> None:
+        """Switch the outputs off (when the firmware still answers) and release the connection."""
+        if self._closed:
+            return
+        try:
+            self._outputs_off_quietly()
+        finally:
+            self._closed = True
+            self._release()
+
+    def _release(self) -> None:
+        """Free the transport after :meth:`close`; nothing to free by default (HTTP requests)."""
+
     def describe(self) -> dict:
         """Rig metadata: backend, dialect, where, firmware."""
         return {"backend": type(self).__name__, "dialect": self.dialect.name, "port": self._where,
@@ -473,19 +516,9 @@ class _GcodeMachine:
         return False
 
 
-def _positive(value, what: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be a positive number, got {value!r}") from None
-    if not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{what} must be a positive number, got {value!r}")
-    return v
-
-
 # ---------------------------------------------------------------------------- the serial controller
 
-class GcodeController(_GcodeMachine):
+class GcodeController(GcodeMachine):
     """A Marlin, RepRapFirmware or Klipper motion controller over a byte stream.
 
     Parameters
@@ -529,8 +562,8 @@ class GcodeController(_GcodeMachine):
                  move_timeout: float = 120.0, outputs: dict | None = None, line_numbers: bool | None = None,
                  max_resends: int = 3, feed: float = 50.0, decimals: int = 3, settle: float = 0.0,
                  boot_wait: float = 0.0, connect: bool = True):
+        super().__init__(dialect, envelope, timeout, move_timeout, outputs, feed, decimals, settle)
         self.transport = transport
-        self._setup(dialect, envelope, timeout, move_timeout, outputs, feed, decimals, settle)
         self.line_numbers = self.dialect.line_numbers if line_numbers is None else bool(line_numbers)
         self.max_resends = int(max_resends)
         if self.max_resends < 0:
@@ -605,18 +638,12 @@ class GcodeController(_GcodeMachine):
             self._position = self.query_position()
             self._connected = True
 
-    def close(self) -> None:
-        """Switch the outputs off (when the firmware still answers) and close the transport."""
-        if self._closed:
-            return
+    def _release(self) -> None:
+        """Close the transport."""
         try:
-            self._outputs_off_quietly()
-        finally:
-            self._closed = True
-            try:
-                self.transport.close()
-            except Exception:   # the port may already be gone
-                pass
+            self.transport.close()
+        except Exception:   # the port may already be gone
+            pass
 
     # -- queries ------------------------------------------------------------------
     def query_position(self) -> np.ndarray:
@@ -643,7 +670,7 @@ class GcodeController(_GcodeMachine):
             raise ValueError(f"send() takes one G-code line, got {command!r}")
         self._check_fault()
         try:
-            return self._run(command, self.timeout if timeout is None else _positive(timeout, "timeout"))
+            return self._run(command, self.timeout if timeout is None else positive(timeout, "timeout", unit="s"))
         except KeyboardInterrupt:
             self.emergency_stop(reason=f"interrupted by the user while waiting for '{command}'")
             raise
@@ -830,7 +857,7 @@ class GcodeController(_GcodeMachine):
                 if self.line_numbers and low.startswith("error") and _RESEND_ERROR_RE.search(s):
                     resend_error = s          # a resend request follows
                     continue
-                if _HALT_RE.search(s):
+                if HALT_RE.search(s):
                     raise self._firmware_error(command, s, halted=True, in_step=False)
                 if pending_error is None:
                     pending_error = s

@@ -40,7 +40,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from pkmcal.drivers.controller import _PLACEHOLDERS, checksum, get_dialect, parse_outputs, template_regex
+from pkmcal.drivers.controller import PLACEHOLDERS, checksum, get_dialect, parse_outputs, template_regex
 
 __all__ = ["EmulatedFirmware", "Faults", "FakeMoonraker"]
 
@@ -146,7 +146,7 @@ class EmulatedFirmware:
         for name, spec in self._specs.items():
             if spec.kind == "template":
                 regex, placeholder = template_regex(spec.pin)
-                self._templates.append((name, regex, _PLACEHOLDERS[placeholder]))
+                self._templates.append((name, regex, PLACEHOLDERS[placeholder]))
             elif spec.kind == "spindle":
                 self._spindle = name
             elif self.dialect.name == "reprap":

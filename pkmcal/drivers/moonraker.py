@@ -25,8 +25,9 @@ from http.client import HTTPException
 
 import numpy as np
 
+from pkmcal.common.checks import positive
 from pkmcal.drivers.base import DeviceError
-from pkmcal.drivers.controller import _HALT_RE, FirmwareError, _GcodeMachine
+from pkmcal.drivers.controller import HALT_RE, FirmwareError, GcodeMachine
 from pkmcal.drivers.safety import Envelope
 
 __all__ = ["MoonrakerTransport", "MoonrakerController"]
@@ -53,9 +54,7 @@ class MoonrakerTransport:
         if parts.scheme not in ("http", "https") or not parts.netloc:
             raise ValueError(f"Moonraker address must look like http://host:7125, got {base_url!r}")
         self.base_url = url.rstrip("/")
-        self.timeout = float(timeout)
-        if not (np.isfinite(self.timeout) and self.timeout > 0):
-            raise ValueError(f"timeout must be a positive number [s], got {timeout!r}")
+        self.timeout = positive(timeout, "timeout", unit="s")
         self.api_key = api_key
         self._opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
 
@@ -93,7 +92,7 @@ class MoonrakerTransport:
             if firmware:
                 raise FirmwareError(f"Klipper (Moonraker at {self.base_url}) answered '{what}' with HTTP "
                                     f"{exc.code}: {message}", message, command=what,
-                                    halted=bool(_HALT_RE.search(message))) from None
+                                    halted=bool(HALT_RE.search(message))) from None
             raise DeviceError(f"Moonraker at {self.base_url} refused '{what}' (HTTP {exc.code}): {message}") from None
         except (TimeoutError, socket.timeout):
             raise DeviceError(f"Moonraker at {self.base_url} did not answer '{what}' within {t:g} s; check that "
@@ -158,7 +157,7 @@ def _error_message(exc: urllib.error.HTTPError) -> str:
     return text[:300] or str(exc.reason)
 
 
-class MoonrakerController(_GcodeMachine):
+class MoonrakerController(GcodeMachine):
     """Klipper through Moonraker: the Machine Protocol over HTTP.
 
     Parameters
@@ -183,7 +182,7 @@ class MoonrakerController(_GcodeMachine):
     def __init__(self, base_url, *, envelope: Envelope, timeout: float = 10.0, move_timeout: float = 120.0,
                  outputs: dict | None = None, feed: float = 50.0, decimals: int = 3, settle: float = 0.0,
                  api_key: str | None = None, connect: bool = True):
-        self._setup("klipper", envelope, timeout, move_timeout, outputs, feed, decimals, settle)
+        super().__init__("klipper", envelope, timeout, move_timeout, outputs, feed, decimals, settle)
         self.transport = (base_url if isinstance(base_url, MoonrakerTransport)
                           else MoonrakerTransport(base_url, self.timeout, api_key=api_key))
         self._where = self.transport.base_url
@@ -235,11 +234,3 @@ class MoonrakerController(_GcodeMachine):
 
     def _on_interrupt(self, command: str) -> None:
         pass   # HTTP requests cannot get out of step
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        try:
-            self._outputs_off_quietly()
-        finally:
-            self._closed = True

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pkmcal.common.checks import positive
 from pkmcal.drivers.base import CompensatedMachine, DeviceError
 
 __all__ = ["Envelope", "EnvelopeError", "CorrectionError", "SafeCompensatedMachine", "check_compensation",
@@ -60,8 +61,7 @@ class Envelope:
             radius, z_min, z_max = float(radius), float(z_min), float(z_max)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"envelope limits must be numbers [mm]: {exc}") from None
-        if not (np.isfinite(radius) and radius > 0):
-            raise ValueError(f"envelope radius must be a positive number [mm], got {radius!r}")
+        radius = positive(radius, "envelope radius", unit="mm")
         if not (np.isfinite(z_min) and np.isfinite(z_max) and z_min < z_max):
             raise ValueError(f"envelope z range must be finite with z_min < z_max [mm], got "
                              f"z_min={z_min!r}, z_max={z_max!r}")
@@ -149,16 +149,6 @@ def correction_size(commands, targets) -> np.ndarray:
     return np.where(np.isfinite(d), d, np.inf)
 
 
-def _check_limit(max_correction) -> float:
-    try:
-        m = float(max_correction)
-    except (TypeError, ValueError):
-        raise ValueError(f"max_correction must be a positive number [mm], got {max_correction!r}") from None
-    if not (np.isfinite(m) and m > 0):
-        raise ValueError(f"max_correction must be a positive number [mm], got {max_correction!r}")
-    return m
-
-
 class SafeCompensatedMachine(CompensatedMachine):
     """A :class:`~pkmcal.drivers.CompensatedMachine` that refuses implausible corrections.
 
@@ -185,7 +175,7 @@ class SafeCompensatedMachine(CompensatedMachine):
     def __init__(self, machine, compensation, *, max_correction: float = 4.0, extrapolate: bool = False,
                  envelope: Envelope | None = None):
         super().__init__(machine, compensation, extrapolate=extrapolate)
-        self.max_correction = _check_limit(max_correction)
+        self.max_correction = positive(max_correction, "max_correction", unit="mm")
         self.envelope = envelope
 
     def command_for(self, target) -> np.ndarray:
@@ -246,7 +236,7 @@ def check_compensation(compensation, region_points, max_correction: float = 4.0,
     EnvelopeError
         A command outside the envelope.
     """
-    limit = _check_limit(max_correction)
+    limit = positive(max_correction, "max_correction", unit="mm")
     t = np.atleast_2d(np.asarray(region_points, dtype=float))
     if t.ndim != 2 or t.shape[1] != 3 or len(t) == 0:
         raise ValueError(f"region_points must have shape (N, 3) with N >= 1 [mm], got shape {np.shape(region_points)}")

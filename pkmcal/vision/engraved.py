@@ -37,6 +37,7 @@ import pandas as pd
 from scipy.spatial import cKDTree
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.checks import positive
 from pkmcal.vision.datum import RigidTransform, fit_rigid
 
 __all__ = ["MM_PER_INCH", "EXPECTED_ROTATION", "ScanError", "ScanOrientationError", "ScanMismatchError",
@@ -128,16 +129,6 @@ def _as_grey(image) -> np.ndarray:
     elif img.dtype != np.uint8:
         raise ScanError(f"the scan must be 8- or 16-bit greyscale, got dtype {img.dtype}")
     return img
-
-
-def _check_dpi(dpi) -> float:
-    try:
-        d = float(dpi)
-    except (TypeError, ValueError):
-        raise ScanError(f"dpi must be the scan's resolution in dots per inch (e.g. 1200), got {dpi!r}") from None
-    if not (np.isfinite(d) and d > 0):
-        raise ScanError(f"dpi must be a positive number (the scan's resolution, e.g. 1200), got {dpi!r}")
-    return d
 
 
 # ---------------------------------------------------------------------------- detection
@@ -280,7 +271,7 @@ def detect_marks(image, dpi, *, mark_size=(0.12, 1.0), max_elongation: float = 1
         Not a greyscale image, or a bad dpi.
     """
     img = _as_grey(image)
-    dpi = _check_dpi(dpi)
+    dpi = positive(dpi, "dpi", hint="the scan's resolution in dots per inch, e.g. 1200", error=ScanError)
     px = MM_PER_INCH / dpi
     lo_d, hi_d = (float(v) for v in mark_size)
     if not 0 < lo_d < hi_d:
