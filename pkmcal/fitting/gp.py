@@ -123,7 +123,8 @@ class GaussianProcessFitter(Fitter):
     --------
     >>> from pkmcal.workspace import CircularGrid
     >>> xy = CircularGrid(100.0, 10.0).points[:, :2]
-    >>> f = GaussianProcessFitter().fit(xy, np.exp(-(xy ** 2).sum(axis=1) / 5000.0))
+    >>> values = np.exp(-(xy ** 2).sum(axis=1) / 5000.0)
+    >>> f = GaussianProcessFitter(optimize=False).fit(xy, values)   # default hyper-parameters: fast
     >>> bool(f.predict_std([[0.0, 0.0]])[0] < f.predict_std([[300.0, 0.0]])[0])
     True
     """

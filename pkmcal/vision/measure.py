@@ -228,10 +228,21 @@ def measure_point(laser_image, led_image, *, intrinsics=None, square: float = 10
 
     Examples
     --------
-    >>> from pkmcal.vision.measure import measure_point
-    >>> m = measure_point(laser, led, intrinsics=camera.intrinsics)   # doctest: +SKIP
-    >>> m.fraction, m.square_is_white                                   # doctest: +SKIP
-    (array([3.412, 7.905]), True)
+    Two images of the simulated camera (:mod:`pkmcal.sim`) at one stop, and
+    where the spot is inside its square, against the simulator's truth:
+
+    >>> import numpy as np
+    >>> from pkmcal.drivers.sim import camera_for_world
+    >>> from pkmcal.sim import SimWorld
+    >>> world = SimWorld("paper_like")
+    >>> camera = camera_for_world(world, seed=5)
+    >>> t = world.move([12.0, -31.0, 0.0])            # the time the move takes [s]
+    >>> laser, led = camera.render(laser=1.0, leds=0.0), camera.render(laser=0.0, leds=1.0)
+    >>> m = measure_point(laser, led, intrinsics=camera.intrinsics)
+    >>> m.fraction.round(2), m.square_is_white
+    (array([8.17, 0.32]), False)
+    >>> bool(np.abs(m.fraction - camera.true_spot_board() % 10.0).max() < 0.01)   # [mm]
+    True
     """
     laser = as_gray(laser_image, "laser_image")
     led = as_gray(led_image, "led_image")
