@@ -32,8 +32,10 @@ from pkmcal.drivers import open_sim_rig
 from pkmcal.workflow.engraving import engraving_grid, verify_by_engraving
 from pkmcal.errormap import deviation_stats
 from pkmcal.workflow.procedures import run_xy_scan, run_z_scan
-from pkmcal.sim.camera import BoardSpec, camera_for_world
-from pkmcal.vision.intrinsics import calibrate_camera, render_calibration_views
+from pkmcal.sim.camera import BoardSpec
+from pkmcal.drivers.sim import camera_for_world
+from pkmcal.vision.intrinsics import calibrate_camera
+from pkmcal.sim.camera import render_calibration_views
 from pkmcal.workspace import CircularGrid
 
 SCHEME = "bilinear"

@@ -31,7 +31,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pkmcal.sim import SimWorld  # noqa: E402
-from pkmcal.sim.camera import LightSpec, camera_for_world  # noqa: E402
+from pkmcal.sim.camera import LightSpec
+from pkmcal.drivers.sim import camera_for_world  # noqa: E402
 from pkmcal.vision.corners import DetectionFailure, detect_corners_opencv, detect_corners_paper  # noqa: E402
 from pkmcal.vision.measure import measure_point  # noqa: E402
 from pkmcal.vision.spot import locate_spot_threshold, locate_spot_weighted  # noqa: E402

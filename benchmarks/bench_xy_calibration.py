@@ -23,7 +23,8 @@ from pkmcal.workflow.calibration import (load_xy_maps, load_z_map, table2_rows, 
 from pkmcal.drivers import open_sim_rig
 from pkmcal.workflow.procedures import run_xy_scan, run_z_scan
 from pkmcal.sim import OracleCompensation
-from pkmcal.vision.intrinsics import calibrate_camera, render_calibration_views
+from pkmcal.vision.intrinsics import calibrate_camera
+from pkmcal.sim.camera import render_calibration_views
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
 
 SCHEMES = ("cubic", "bicubic", "bilinear")

@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from pkmcal.common.atomic import atomic_write, fsync_dir
 
@@ -1015,7 +1016,6 @@ class Session:
             exact values appended; any other column holds the strings as
             written (``object``).
         """
-        import pandas as pd  # deferred: writers in measurement loops do not need pandas
 
         self._refresh()
         rows = self._scanner.rows

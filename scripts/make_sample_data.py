@@ -50,7 +50,8 @@ import numpy as np
 from pkmcal.workflow.calibration import load_z_map, z_compensation
 from pkmcal.drivers import open_sim_rig
 from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan
-from pkmcal.vision.intrinsics import Intrinsics, calibrate_camera, render_calibration_views
+from pkmcal.vision.intrinsics import Intrinsics, calibrate_camera
+from pkmcal.sim.camera import render_calibration_views
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
 from pkmcal.workflow.xyprocess import load_xy_results, process_xy_session, xy_error_maps
 

@@ -19,14 +19,14 @@ from PIL import Image
 
 from pkmcal import board
 from pkmcal.board import (
-                          PAPER_SIZES,
-                          BoardLayout,
-                          board_figure,
-                          board_layout,
-                          scale_correction,
-                          scale_report,
-                          write_board_pdf,
-                          )
+    PAPER_SIZES,
+    BoardLayout,
+    board_figure,
+    board_layout,
+    scale_correction,
+    scale_report,
+    write_board_pdf,
+)
 
 PT_PER_MM = 72.0 / 25.4
 LAYOUT_CASES = [  # (square, paper, landscape, margin)

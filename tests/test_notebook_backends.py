@@ -215,7 +215,7 @@ def test_notebook_02_over_emulated_devices_of_the_example_rig_file(work):
     from pkmcal.drivers.emulated import EmulatedFirmware
     from pkmcal.drivers.controller import GcodeController
     from pkmcal.sim import SimWorld
-    from pkmcal.sim.camera import camera_for_world
+    from pkmcal.drivers.sim import camera_for_world
 
     world = SimWorld("paper_like")
     fw = EmulatedFirmware("marlin", world, outputs={"laser": 4, "leds": 5})
@@ -258,7 +258,7 @@ class FrameCamera:
 
 
 def test_notebook_01_takes_its_photos_with_the_rigs_camera(work):
-    from pkmcal.vision.intrinsics import render_calibration_views
+    from pkmcal.sim.camera import render_calibration_views
 
     ns = run_cells("01_camera_intrinsics", ["04"], REAL_TWIN + "N_VIEWS = 4\nVIEW_PAUSE = 0.0\n")
     assert ns["spec"] is None and ns["rig"].name == "paper-like-twin"

@@ -14,12 +14,12 @@ import pytest
 
 from pkmcal import session as session_mod
 from pkmcal.session import (
-                            CorruptRecordsError,
-                            Session,
-                            SessionError,
-                            SessionExistsError,
-                            SessionMismatchError,
-                            )
+    CorruptRecordsError,
+    Session,
+    SessionError,
+    SessionExistsError,
+    SessionMismatchError,
+)
 
 COLUMNS = ["point", "cycle", "x", "z", "note"]
 IDENTITY = {"grid": {"radius": 127.49, "spacing": 5.0, "center": [0.0, 0.0]},

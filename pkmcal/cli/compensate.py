@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import hashlib
 import sys
+from pathlib import Path
+
+from pkmcal.compensation import Compensation
+from pkmcal.export.gcode import compensate_file
 
 __all__ = ["add_parser"]
 
 
 def _load_map(path, xy_only: bool):
     """The compensation and its header label (file name, sha256, and the directions used)."""
-    import hashlib
-    from pathlib import Path
-
-    from pkmcal.compensation import Compensation
 
     path = Path(path)
     label = f"{path.name} (sha256 {hashlib.sha256(path.read_bytes()).hexdigest()})"
@@ -26,8 +27,6 @@ def _load_map(path, xy_only: bool):
 
 
 def _compensate(args) -> int:
-    from pkmcal.export.gcode import compensate_file
-
     try:
         comp, label = _load_map(args.map, args.xy_only)
         report = compensate_file(args.input, args.output, comp, map_label=label, tolerance=args.tolerance,

@@ -10,16 +10,19 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from pkmcal.common.atomic import atomic_write
+from pkmcal.compensation import Compensation
+from pkmcal.errormap import table2_frame
+from pkmcal.export.plots import figure_8, figure_9, save_figure
+from pkmcal.vision.engraved import ScanError
+from pkmcal.workflow.engraving import engraving_fiducials, engraving_gcode, engraving_grid, process_scan
+
 __all__ = ["add_parser", "JOB_FILE"]
 
 JOB_FILE = "engraving_job.json"
 
 
 def _gcode(args) -> int:
-    from pkmcal.common.atomic import atomic_write
-    from pkmcal.compensation import Compensation
-    from pkmcal.workflow.engraving import engraving_fiducials, engraving_gcode, engraving_grid
-
     out = Path(args.out)
     points = engraving_grid(args.spacing, args.radius, (args.sheet[0], args.sheet[1]), margin=args.margin)
     fid = engraving_fiducials(points, args.spacing)
@@ -63,17 +66,11 @@ def _load_job(path) -> dict:
 
 
 def _process(args) -> int:
-    from pkmcal.common.atomic import atomic_write
-    from pkmcal.workflow.engraving import engraving_grid, process_scan
-    from pkmcal.errormap import table2_frame
-    from pkmcal.export.plots import figure_8, figure_9, save_figure
-
     job = _load_job(args.job)
     points = engraving_grid(float(job["spacing"]), job["radius"], tuple(job["sheet"]), margin=float(job["margin"]))
     if job.get("points") is not None and int(job["points"]) != len(points):
         raise ValueError(f"{args.job}: the job file says {job['points']} grid points, but its settings give "
                          f"{len(points)}; write it again with 'pkmcal engrave gcode'")
-    from pkmcal.vision.engraved import ScanError
 
     try:
         res = process_scan(args.scan, args.dpi, points, scanner_calibration=args.scanner_calibration,

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
+
+from pkmcal.compensation import Compensation
+from pkmcal.errormap import ErrorMap
+from pkmcal.export.firmware import read_firmware_mesh, write_klipper_mesh, write_rrf_heightmap
 
 __all__ = ["add_parser"]
 
@@ -13,8 +18,6 @@ _RRF_DEFAULT_MAX = 441
 
 def _load_source(path: str):
     """A Compensation (JSON) or a z error map (CSV with its .json sidecar)."""
-    from pkmcal.compensation import Compensation
-    from pkmcal.errormap import ErrorMap
 
     p = Path(path)
     if p.suffix.lower() == ".csv":
@@ -23,8 +26,6 @@ def _load_source(path: str):
 
 
 def _export(args) -> int:
-    from pkmcal.export.firmware import write_klipper_mesh, write_rrf_heightmap
-
     src = _load_source(args.map)
     if args.format == "rrf":
         if args.count is not None or args.profile is not None or args.algo is not None or args.pps is not None:
@@ -53,8 +54,6 @@ def _export(args) -> int:
 
 
 def _import(args) -> int:
-    from pkmcal.export.firmware import read_firmware_mesh
-
     mesh = read_firmware_mesh(args.file, profile=args.profile, format=args.format)
     emap = mesh.to_error_map()
     emap.save(args.output)
@@ -70,8 +69,6 @@ def _import(args) -> int:
 
 
 def _pps(text: str) -> tuple[int, int]:
-    import argparse
-
     try:
         parts = [int(v) for v in text.split(",")]
     except ValueError:

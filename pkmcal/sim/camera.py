@@ -37,7 +37,8 @@ import numpy as np
 
 from pkmcal.vision.intrinsics import UNDISTORT_CRITERIA, Intrinsics
 
-__all__ = ["BoardSpec", "CameraSpec", "LightSpec", "CameraPose", "SimCamera", "camera_for_world",
+__all__ = ["BoardSpec", "CameraSpec", "LightSpec", "CameraPose", "Raster", "raster_for", "render_scene",
+           "plane_homography", "board_from_xy", "project_board", "render_calibration_views",
            "render_board_view", "calibration_view_poses"]
 
 
@@ -374,7 +375,7 @@ class CameraPose:
 
 # ================================================================ the renderer core
 
-class _Raster:
+class Raster:
     """Per-camera precomputation: every pixel centre's undistorted normalised ray."""
 
     def __init__(self, spec: CameraSpec):
@@ -404,8 +405,9 @@ class _Raster:
 
 
 @functools.lru_cache(maxsize=4)
-def _raster(spec: CameraSpec) -> _Raster:
-    return _Raster(spec)
+def raster_for(spec: CameraSpec) -> Raster:
+    """The :class:`Raster` of a camera, cached: building one undistorts every pixel (~0.1 s)."""
+    return Raster(spec)
 
 
 def _square_wave(t: np.ndarray, k: float, tmp: np.ndarray) -> np.ndarray:
@@ -437,7 +439,7 @@ def _homography_apply(H: np.ndarray, pts_h: np.ndarray) -> np.ndarray:
     return q[:, :2] / q[:, 2:3]
 
 
-def _reflectance(raster: _Raster, board: BoardSpec, board_from_norm: np.ndarray):
+def _reflectance(raster: Raster, board: BoardSpec, board_from_norm: np.ndarray):
     """Anti-aliased board reflectance seen by every pixel.
 
     Returns
@@ -509,7 +511,7 @@ def _reflectance(raster: _Raster, board: BoardSpec, board_from_norm: np.ndarray)
     return refl, H_loc, offset, footprint
 
 
-def _project_board(spec: CameraSpec, board_from_norm: np.ndarray, uv) -> np.ndarray:
+def project_board(spec: CameraSpec, board_from_norm: np.ndarray, uv) -> np.ndarray:
     """(N, 2) pixel positions (with distortion) of board points (N, 2) [mm]."""
     uv = np.atleast_2d(np.asarray(uv, dtype=float))
     n = _homography_apply(np.linalg.inv(board_from_norm), np.column_stack([uv, np.ones(len(uv))]))
@@ -518,8 +520,8 @@ def _project_board(spec: CameraSpec, board_from_norm: np.ndarray, uv) -> np.ndar
     return px.reshape(-1, 2)
 
 
-def _render(spec: CameraSpec, board: BoardSpec, board_from_norm: np.ndarray, irradiance,
-            rng: np.random.Generator, spot: dict | None = None) -> np.ndarray:
+def render_scene(spec: CameraSpec, board: BoardSpec, board_from_norm: np.ndarray, irradiance,
+                 rng: np.random.Generator, spot: dict | None = None) -> np.ndarray:
     """The renderer core: an 8-bit image of a board seen through a plane homography.
 
     Parameters
@@ -532,7 +534,7 @@ def _render(spec: CameraSpec, board: BoardSpec, board_from_norm: np.ndarray, irr
         The laser: ``uv`` (2,) centre [mm], ``sigma`` [mm], ``power`` peak
         irradiance, ``bias_free`` bool.
     """
-    raster = _raster(spec)
+    raster = raster_for(spec)
     refl, H_loc, offset, footprint = _reflectance(raster, board, board_from_norm)
     img = refl * irradiance if isinstance(irradiance, np.ndarray) else refl * np.float32(irradiance)
     if spot is not None and spot["power"] > 0:
@@ -555,7 +557,7 @@ def _render(spec: CameraSpec, board: BoardSpec, board_from_norm: np.ndarray, irr
 def _add_spot(spec, board, board_from_norm, raster, refl, img, H_loc, offset, footprint, spot):
     sigma = float(spot["sigma"])
     centre_uv = np.asarray(spot["uv"], dtype=float)
-    px = _project_board(spec, board_from_norm, centre_uv[None, :])[0]
+    px = project_board(spec, board_from_norm, centre_uv[None, :])[0]
     sx, sy = board.print_scale
     mm_per_px = min(footprint[0] * sx, footprint[1] * sy)
     r = int(math.ceil(5.0 * sigma / max(mm_per_px, 1e-9))) + 3
@@ -574,7 +576,7 @@ def _add_spot(spec, board, board_from_norm, raster, refl, img, H_loc, offset, fo
     img[y0:y1, x0:x1] += (spot["power"] * g * r_laser).astype(np.float32)
 
 
-def _plane_homography(pose: CameraPose, plane_z: float = 0.0, tilt_x: float = 0.0,
+def plane_homography(pose: CameraPose, plane_z: float = 0.0, tilt_x: float = 0.0,
                       tilt_y: float = 0.0) -> np.ndarray:
     """(3, 3) homography normalised camera coords -> parent (x, y) of the plane
     z = plane_z + tan(tilt_x) x + tan(tilt_y) y hit by each ray."""
@@ -585,7 +587,8 @@ def _plane_homography(pose: CameraPose, plane_z: float = 0.0, tilt_x: float = 0.
     return M @ pose.rotation
 
 
-def _board_from_xy(board: BoardSpec) -> np.ndarray:
+def board_from_xy(board: BoardSpec) -> np.ndarray:
+    """(3, 3) homography: machine (x, y) [mm] -> board (u, v) [mm] of the printed board."""
     Ainv = np.linalg.inv(board.machine_from_board_matrix)
     H = np.eye(3)
     H[:2, :2] = Ainv
@@ -604,11 +607,11 @@ def render_board_view(camera: CameraSpec, board: BoardSpec, pose: CameraPose, rn
     rotation 0, the board frame itself). Returns a (height, width) uint8 image.
     """
     lights = lights or LightSpec()
-    raster = _raster(camera)
+    raster = raster_for(camera)
     irr = raster.illumination(lights.led_falloff, lights.led_gradient_angle) * np.float32(lights.led)
     irr = irr + np.float32(lights.ambient)
-    H = _board_from_xy(board) @ _plane_homography(pose)
-    return _render(camera, board, H, irr, rng)
+    H = board_from_xy(board) @ plane_homography(pose)
+    return render_scene(camera, board, H, irr, rng)
 
 
 def calibration_view_poses(camera: CameraSpec, n_views: int, pattern_size, square: float,
@@ -646,12 +649,12 @@ def calibration_view_poses(camera: CameraSpec, n_views: int, pattern_size, squar
             pose = CameraPose(rotation=R, centre=target - d * R[:, 2])
             if pose.centre[2] <= 0:
                 continue
-            H = _plane_homography(pose)
+            H = plane_homography(pose)
             # every corner of the sheet in front of the camera and inside the image
             cam = pose.camera_from_parent(np.column_stack([outline, np.zeros(4)]))
             if np.any(cam[:, 2] <= 0):
                 continue
-            px = _project_board(camera, H, outline)
+            px = project_board(camera, H, outline)
             if np.all((px[:, 0] > 8) & (px[:, 0] < camera.width - 9) & (px[:, 1] > 8)
                       & (px[:, 1] < camera.height - 9)):
                 poses.append(pose)
@@ -662,163 +665,39 @@ def calibration_view_poses(camera: CameraSpec, n_views: int, pattern_size, squar
     return poses, board
 
 
-# ================================================================ the simulated camera
+def render_calibration_views(camera_spec, n_views: int = 15, pattern_size=(9, 6), square: float = 3.0,
+                             rng: np.random.Generator | None = None, *, lights=None,
+                             max_tilt: float = 35.0, fill: tuple[float, float] = (0.5, 0.85)) -> list[np.ndarray]:
+    """Photos of a small calibration chessboard taken by a simulated camera.
 
-class SimCamera:
-    """The eye-in-hand camera of the simulated machine (the ``Camera`` Protocol).
+    The same renderer as the measurement images, so
+    calibrating on these recovers the simulated camera's K and distortion.
 
     Parameters
     ----------
-    world : SimWorld
-        The machine; the camera reads ``world.true_tcp()``, the table and ``world.outputs``.
-    board : BoardSpec, optional
-    camera : CameraSpec, optional
-    lights : LightSpec, optional
-    rng : numpy.random.Generator, optional
-        Mount jitter and sensor noise (two independent streams are drawn from
-        it); default ``default_rng(world.spec.seed + 2)``.
+    camera_spec : pkmcal.sim.camera.CameraSpec
+        The camera (intrinsics, sensor noise, blur).
+    n_views : int
+        Number of images.
+    pattern_size : (cols, rows)
+        Inner corners of the board (it has (cols+1) x (rows+1) squares and a
+        white margin of one square).
+    square : float
+        Square side [mm].
+    rng : numpy.random.Generator
+        Poses and sensor noise.
+    lights : pkmcal.sim.camera.LightSpec, optional
+        LED illumination (its uneven falloff is kept).
+    max_tilt : float
+        Largest tilt of the board about its x and y axes [deg].
+    fill : (lo, hi)
+        Range of the board's apparent size as a fraction of the image's smaller side.
 
-    Attributes
-    ----------
-    width, height : int
-        Image size [px].
-    fail_next : int
-        Test hook: the next ``fail_next`` grabs raise DeviceError (no frame).
-
-    Notes
-    -----
-    A *stop* is the state between two moves (or homings) of the world. The mount
-    jitter is drawn once per stop, on the first grab or pose query, so both
-    images of one stop see the same camera pose.
+    Returns
+    -------
+    list of (height, width) uint8 images
     """
-
-    def __init__(self, world, board: BoardSpec | None = None, camera: CameraSpec | None = None,
-                 lights: LightSpec | None = None, rng: np.random.Generator | None = None):
-        self.world = world
-        self.board = board or BoardSpec()
-        self.spec = camera or CameraSpec()
-        self.lights = lights or LightSpec()
-        rng = rng if rng is not None else np.random.default_rng(world.spec.seed + 2)
-        seeds = rng.integers(0, 2 ** 63 - 1, size=2)
-        self._rng_pose = np.random.default_rng(int(seeds[0]))
-        self._rng_noise = np.random.default_rng(int(seeds[1]))
-        self.width = self.spec.width
-        self.height = self.spec.height
-        self.fail_next = 0
-        self._stop = None
-        self._jitter = None
-        self._raster = _raster(self.spec)
-        self._irr_cache: dict[float, np.ndarray] = {}
-
-    # ------------------------------------------------------------ Camera Protocol
-    def grab(self) -> np.ndarray:
-        """A frame of the current scene, (height, width) uint8 [grey levels].
-
-        Advances the simulated clock by ``frame_time``.
-
-        Raises
-        ------
-        DeviceError
-            While ``fail_next`` > 0 (the camera returned no frame).
-        """
-        from pkmcal.drivers.base import DeviceError
-
-        self.world.time += self.spec.frame_time
-        if self.fail_next > 0:
-            self.fail_next -= 1
-            raise DeviceError("simulated camera: no frame (the capture timed out); check the cable and "
-                              "that no other program holds the camera")
-        return self.render()
-
-    def close(self) -> None:
-        pass
-
-    @property
-    def intrinsics(self) -> Intrinsics:
-        """The camera's true K and distortion."""
-        return self.spec.intrinsics
-
-    # ------------------------------------------------------------ rendering
-    def render(self, laser: float | None = None, leds: float | None = None) -> np.ndarray:
-        """Render the current stop with the given light levels (default: ``world.outputs``),
-        without advancing the clock. (height, width) uint8."""
-        out = self.world.outputs
-        laser = float(out.get("laser", 0.0) if laser is None else laser)
-        leds = float(out.get("leds", 0.0) if leds is None else leds)
-        H = self._board_from_norm()
-        spot = None
-        if laser > 0:
-            spot = {"uv": self.true_spot_board(), "sigma": self.lights.laser_sigma,
-                    "power": laser * self.lights.laser_power, "bias_free": self.lights.bias_free}
-        return _render(self.spec, self.board, H, self._irradiance(leds), self._rng_noise, spot)
-
-    def _irradiance(self, leds: float) -> np.ndarray:
-        irr = self._irr_cache.get(leds)
-        if irr is None:
-            li = self.lights
-            base = self._raster.illumination(li.led_falloff, li.led_gradient_angle)
-            irr = base * np.float32(leds * li.led) + np.float32(li.ambient)
-            if len(self._irr_cache) > 4:
-                self._irr_cache.clear()
-            self._irr_cache[leds] = irr
-        return irr
-
-    # ------------------------------------------------------------ ground truth
-    def _stop_token(self):
-        # A world that counts its moves says so; otherwise SimWorld replaces its
-        # true-carriage array on every move and homing, and holding a reference
-        # to the old one keeps its identity unique.
-        count = getattr(self.world, "move_count", None)
-        if count is not None:
-            return ("count", int(count))
-        q = getattr(self.world, "_q_true", None)
-        if q is not None:
-            return ("q", q)
-        return ("count", hash(tuple(np.asarray(self.world.commanded, float))))   # same place, same stop
-
-    def _same_stop(self, token) -> bool:
-        if self._stop is None or token[0] != self._stop[0]:
-            return False
-        return token[1] == self._stop[1] if token[0] == "count" else token[1] is self._stop[1]
-
-    def true_pose(self) -> CameraPose:
-        """Where the camera really is at this stop (machine frame). Ground truth."""
-        token = self._stop_token()
-        if not self._same_stop(token):
-            s = self.spec
-            shift = self._rng_pose.normal(0.0, s.jitter_shift, 3) if s.jitter_shift > 0 else np.zeros(3)
-            tilt = self._rng_pose.normal(0.0, s.jitter_tilt, 3) if s.jitter_tilt > 0 else np.zeros(3)
-            self._jitter = (shift, cv2.Rodrigues(np.radians(tilt))[0])
-            self._stop = token
-        shift, R_tilt = self._jitter
-        centre = self.world.true_tcp() + np.asarray(self.spec.mount_offset) + shift
-        return CameraPose(rotation=self.spec.mount_matrix @ R_tilt, centre=centre)
-
-    def _board_from_norm(self) -> np.ndarray:
-        t = self.world.spec.table
-        return _board_from_xy(self.board) @ _plane_homography(self.true_pose(), t.z, t.tilt_x, t.tilt_y)
-
-    def true_spot_machine(self) -> np.ndarray:
-        """(2,) machine (x, y) of the laser spot centre on the table [mm]. Ground truth."""
-        return self.world.true_tcp()[:2] + np.asarray(self.lights.laser_offset)
-
-    def true_spot_board(self) -> np.ndarray:
-        """(2,) board (u, v) of the laser spot centre [nominal mm]. Ground truth."""
-        return self.board.board_from_machine(self.true_spot_machine()[None, :])[0]
-
-    def project_board(self, uv) -> np.ndarray:
-        """(N, 2) pixel positions [px] (lens distortion included) of board points
-        (N, 2) [mm] at this stop. Ground truth."""
-        return _project_board(self.spec, self._board_from_norm(), uv)
-
-    def true_spot_pixel(self) -> np.ndarray:
-        """(2,) pixel position of the laser spot centre [px]. Ground truth."""
-        return self.project_board(self.true_spot_board()[None, :])[0]
-
-
-def camera_for_world(world, board: BoardSpec | None = None, camera: CameraSpec | None = None,
-                     lights: LightSpec | None = None, seed: int | None = None) -> SimCamera:
-    """A SimCamera on ``world`` with default parts; ``seed`` seeds its noise
-    (default: the world's seed + 2)."""
-    rng = np.random.default_rng(world.spec.seed + 2 if seed is None else int(seed))
-    return SimCamera(world, board=board, camera=camera, lights=lights, rng=rng)
+    rng = rng if rng is not None else np.random.default_rng(0)
+    poses, board = calibration_view_poses(camera_spec, n_views, pattern_size, square, rng,
+                                          max_tilt=max_tilt, fill=fill)
+    return [render_board_view(camera_spec, board, pose, rng, lights=lights) for pose in poses]

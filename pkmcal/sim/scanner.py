@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from pkmcal.sim.engrave import MarkSet, SheetSpec, mark_darkness, reference_marks
@@ -169,7 +170,6 @@ def _placement(sheet: SheetSpec, scanner: ScannerSpec, rng, upside_down: bool, p
 def _lowres_field(sheet_poly_px, shape, q, sheet: SheetSpec, scanner: ScannerSpec, rng):
     """Reflectance on a coarse grid (q pixels per cell): sheet with its texture, the lid, the shadow
     along the sheet's edge. float32 (H/q + 3, W/q + 3)."""
-    import cv2
 
     H, W = shape
     hl, wl = H // q + 3, W // q + 3
@@ -210,7 +210,6 @@ def _lowres_field(sheet_poly_px, shape, q, sheet: SheetSpec, scanner: ScannerSpe
 
 def _strip_field(low, q, r0, r1, W):
     """Rows r0:r1 of the coarse field, bilinearly upsampled exactly as a full-image resize would."""
-    import cv2
 
     b0 = max(r0 // q - 1, 0)
     b1 = min(r1 // q + 2, low.shape[0])
@@ -226,7 +225,6 @@ def _patches(marks: MarkSet, A_px, b_px, blur_px, shape, dust_px, batch: int = 1
     (sheet offsets are affine in the pixel grid), supersampled, then blurred by
     the optics' point spread.
     """
-    import cv2
 
     H, W = shape
     out = []

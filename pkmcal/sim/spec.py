@@ -32,10 +32,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pkmcal.common.tomlfile import read_toml
-from pkmcal.kinematics import DeltaGeometry
-from pkmcal.workspace import PAPER_RADIUS
+from pkmcal.kinematics import DeltaGeometry, UnreachableError
 from pkmcal.sim.errors import Bump, ErrorField, Wave
+from pkmcal.workspace import PAPER_RADIUS
 
 __all__ = [
     "MachineSpec", "MachineSpecError", "MotionModel", "TableSpec", "IndicatorSpec",
@@ -89,7 +91,6 @@ class TableSpec:
 
     def height(self, xy) -> "Any":
         """Surface height (N,) [mm] at (N, 2) points [mm]."""
-        import numpy as np
 
         xy = np.atleast_2d(np.asarray(xy, dtype=float))
         h = (self.z + np.tan(np.radians(self.tilt_x)) * xy[:, 0]
@@ -317,9 +318,6 @@ def machine_spec_from_dict(data: dict, source: str = "<dict>") -> MachineSpec:
 
 
 def _check_reachable(spec: MachineSpec, source: str):
-    import numpy as np
-
-    from pkmcal.kinematics import UnreachableError
 
     a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
     ring = np.column_stack([spec.workspace_radius * np.cos(a), spec.workspace_radius * np.sin(a), np.zeros_like(a)])

@@ -20,19 +20,23 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 
 from pkmcal.common.atomic import atomic_write
-from pkmcal.workflow.calibration import (fit_map, load_xy_maps, load_z_map, region_of, table2_rows, verify_xy, verify_z,
-                                         xyz_compensation)
 from pkmcal.compensation import Compensation
 from pkmcal.drivers.sim import open_sim_rig
 from pkmcal.errormap import table2_frame
 from pkmcal.export.plots import figure_6, figure_7, figure_8, figure_9, publication_style, save_figure
-from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan
-from pkmcal.sim.oracle import OracleCompensation
 from pkmcal.export.table2 import PAPER_TABLE2_FULL, comparison_layout, paper_layout, to_markdown, write_table2
+from pkmcal.sim.camera import render_calibration_views
+from pkmcal.sim.oracle import OracleCompensation
+from pkmcal.vision.intrinsics import calibrate_camera
+from pkmcal.workflow.calibration import (fit_map, load_xy_maps, load_z_map, region_of, table2_rows, verify_xy, verify_z,
+                                         xyz_compensation)
+from pkmcal.workflow.engraving import verify_by_engraving
+from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan
 from pkmcal.workspace import CircularGrid
 
 __all__ = ["PROTOCOLS", "DEFAULT_SCHEMES", "PAPER_TABLE2", "PAPER_TABLE1", "run_demo", "DemoResult"]
@@ -74,9 +78,6 @@ class DemoResult:
 
 def _camera_intrinsics(rig, out: Path, seed: int):
     """Calibrate the simulated camera from views of a small chessboard, as an operator would."""
-    import cv2
-
-    from pkmcal.vision.intrinsics import calibrate_camera, render_calibration_views
 
     views = render_calibration_views(rig.camera.spec, n_views=15, pattern_size=(9, 6), square=3.0,
                                      rng=np.random.default_rng(seed))
@@ -203,7 +204,6 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
     engraved = {}
     if xy and engrave:
         # ---- verification by engraving (section 3.3): the same machine, a real job, a second instrument
-        from pkmcal.workflow.engraving import verify_by_engraving
 
         t = time.perf_counter()
         xy_rank = table2_frame([r for r in rows if r["stage"] == "after" and r["scheme"] != "oracle"

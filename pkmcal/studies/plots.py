@@ -9,12 +9,15 @@ figures are saved with :func:`~pkmcal.export.plots.save_figure`.
 from __future__ import annotations
 
 import contextlib
+import re
 from collections.abc import Mapping
 from typing import Any
 
+import matplotlib as mpl
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from matplotlib.ticker import LogFormatter
 
 from pkmcal.export.plots import plot_deviation_map, publication_style
 
@@ -27,7 +30,6 @@ _ORDER = ("cubic", "poly5", "poly6", "bilinear", "bicubic", "rbf", "clough_toche
 
 def scheme_colors(schemes) -> dict:
     """A fixed colour per scheme (the same scheme has the same colour in every figure); the oracle is black."""
-    import matplotlib as mpl
 
     cycle = mpl.colormaps["tab10"].colors + mpl.colormaps["Dark2"].colors
     known = [s for s in _ORDER if s != "oracle"]
@@ -51,7 +53,6 @@ def _ordered_schemes(schemes) -> list[str]:
 
 def _wrap(label: str, width: int = 18) -> str:
     """A long name (a real map's file name) on several lines, broken after '_' or '-'."""
-    import re
 
     parts = re.split(r"(?<=[_-])", label)
     lines, cur = [], ""
@@ -66,7 +67,6 @@ def _wrap(label: str, width: int = 18) -> str:
 
 def _plain_log(axis) -> None:
     """Plain numbers (2, 50, 0.01) on a log axis instead of 2 x 10^0."""
-    from matplotlib.ticker import LogFormatter
 
     class _Plain(LogFormatter):
         def _num_to_string(self, x, vmin, vmax):

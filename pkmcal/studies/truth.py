@@ -46,8 +46,11 @@ from tqdm.auto import tqdm
 
 from pkmcal.drivers.base import CompensatedMachine
 from pkmcal.errormap import ErrorMap
-from pkmcal.workspace import CircularGrid, cycle_plan
 from pkmcal.sim.oracle import OracleCompensation
+from pkmcal.vision.datum import fit_rigid
+from pkmcal.workflow.procedures import datum_index
+from pkmcal.workflow.xyprocess import RESULT_COLUMNS, xy_error_maps
+from pkmcal.workspace import CircularGrid, cycle_plan
 
 __all__ = ["OracleForMachine", "oracle_compensations", "true_verification", "direct_xy_maps", "VISION_SIGMA",
            "PATHS"]
@@ -233,7 +236,6 @@ def true_verification(rig, compensation, grid: CircularGrid, *, cycles: int = 1,
         carry the aligned physical positions. ``meta["measurement_time_s"]`` is
         the simulated time of the path, ``meta["kind"]`` ``"true-verification"``.
     """
-    from pkmcal.workflow.procedures import datum_index
 
     world = _world(rig)
     want = [d for d in ("x", "y", "z") if d in set(directions)]
@@ -263,7 +265,6 @@ def true_verification(rig, compensation, grid: CircularGrid, *, cycles: int = 1,
         target = pts[point, :2]
         m = dict(meta, measurement_time_s=float(t), xy_datum=xy_datum)
         if xy_datum == "rigid":
-            from pkmcal.vision.datum import fit_rigid
 
             T = fit_rigid(phys, target)
             phys = T.machine_from_board(phys)
@@ -336,7 +337,6 @@ def direct_xy_maps(rig, grid: CircularGrid, *, cycles: int = 6, directions: str 
         As :func:`pkmcal.workflow.calibration.load_xy_maps`; ``meta["measurement_time_s"]``
         is the simulated scan time, ``meta["measurement"]`` ``"direct"``.
     """
-    from pkmcal.workflow.xyprocess import RESULT_COLUMNS, xy_error_maps
 
     world = _world(rig)
     cam = rig.camera

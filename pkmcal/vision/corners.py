@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from pkmcal.common.images import gray8
+
 __all__ = [
     "FAILURE_REASONS",
     "Corners",
@@ -171,13 +173,14 @@ class Corners:
 
 
 def as_gray(image, name: str = "image") -> np.ndarray:
-    """A single-channel uint8 view of an image, or ``DetectionFailure("corrupt_image")``.
+    """A single-channel uint8 view of a camera frame, or ``DetectionFailure("corrupt_image")``.
+
+    The conversion is :func:`pkmcal.common.images.gray8` (uint16 scaled by 1/257, BGR to grey,
+    floats as grey levels); a frame smaller than 16 pixels on a side is refused too.
 
     Parameters
     ----------
     image : (H, W) or (H, W, 3) ndarray
-        uint8 (used as is), uint16 (scaled by 1/257), float in [0, 255] or
-        bool are converted; three channels are taken as BGR.
     name : str
         Used in the message.
 
@@ -185,31 +188,11 @@ def as_gray(image, name: str = "image") -> np.ndarray:
     -------
     (H, W) ndarray of uint8
     """
-    if not isinstance(image, np.ndarray) or image.size == 0:
-        raise DetectionFailure("corrupt_image", f"{name} is not an image (got {type(image).__name__}); "
-                               "pass the camera frame as a numpy array")
-    img = image
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        if img.dtype != np.uint8:
-            img = as_gray(img.mean(axis=2), name)
-        else:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    if img.ndim != 2 or min(img.shape) < 16:
+    img = gray8(image, name, error=lambda msg: DetectionFailure("corrupt_image", msg))
+    if min(img.shape) < 16:
         raise DetectionFailure("corrupt_image", f"{name} has shape {image.shape}; expected (H, W) or "
                                "(H, W, 3) with H, W >= 16")
-    if img.dtype == np.uint8:
-        return img
-    if img.dtype == np.uint16:
-        return (img // 257).astype(np.uint8)
-    if img.dtype == bool:
-        return img.astype(np.uint8) * 255
-    if np.issubdtype(img.dtype, np.number):
-        f = np.asarray(img, dtype=np.float64)
-        if not np.isfinite(f).all():
-            raise DetectionFailure("corrupt_image", f"{name} holds {int((~np.isfinite(f)).sum())} "
-                                   "non-finite pixels; re-capture the frame")
-        return np.clip(np.rint(f), 0, 255).astype(np.uint8)
-    raise DetectionFailure("corrupt_image", f"{name} has dtype {img.dtype}; expected uint8")
+    return img
 
 
 _AXES_RE = re.compile(r"^([xy])([+-])([xy])([+-])$")

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 __all__ = ["RigidTransform", "fit_rigid", "unwrap_squares", "UnwrapResult"]
 
@@ -182,7 +183,6 @@ def unwrap_squares(commanded_xy, fraction, square_is_white, square: float, *, ro
     err = _design(cmd - center, scale) @ coef
     placed = ok & np.isfinite(board).all(axis=1)
     if placed.sum() > 4:
-        from scipy.spatial import cKDTree
 
         resid = np.full((n, 2), np.nan)
         resid[placed] = transform.machine_from_board(board[placed]) - cmd[placed]

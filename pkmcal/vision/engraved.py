@@ -19,7 +19,7 @@ Frames
 
 Orientation marks: three marks at cell centres of the grid near its (-x, -y)
 corner form an L whose arms are 2 and 1 cells long (see
-:func:`pkmcal.workflow.engraving.engraving_fiducials`). A scalene L tells a quarter
+:func:`engraving_fiducials`). A scalene L tells a quarter
 turn, an upside-down scan and a mirrored one apart; in an upright scan it is
 near the top-left corner of the image.
 """
@@ -38,9 +38,10 @@ from scipy.spatial import cKDTree
 
 from pkmcal.common.atomic import atomic_write
 from pkmcal.common.checks import positive
+from pkmcal.common.images import gray8
 from pkmcal.vision.datum import RigidTransform, fit_rigid
 
-__all__ = ["MM_PER_INCH", "EXPECTED_ROTATION", "ScanError", "ScanOrientationError", "ScanMismatchError",
+__all__ = ["engraving_fiducials", "MM_PER_INCH", "EXPECTED_ROTATION", "ScanError", "ScanOrientationError", "ScanMismatchError",
            "ScanDpiError", "MarkDetection", "detect_marks", "MarkMatch", "match_marks", "RegistrationReport",
            "register_marks", "ScannerCalibration", "calibrate_scanner", "REJECT_COLUMNS"]
 
@@ -49,6 +50,50 @@ EXPECTED_ROTATION = -90.0
 STANDARD_DPI = (75, 100, 150, 200, 300, 400, 600, 800, 1200, 1600, 2400, 3200, 4800)
 REJECT_COLUMNS = ["x_mm", "y_mm", "x_px", "y_px", "diameter_mm", "elongation", "contrast", "reason"]
 _MAX_NAMED = 8
+
+
+def engraving_fiducials(points, spacing: float | None = None) -> np.ndarray:
+    """Three orientation marks: an L at cell centres of the grid near its (-x, -y) corner.
+
+    The L's corner ``c``, ``c + (2 s, 0)`` (the long arm, along +x) and
+    ``c + (0, s)`` (the short arm, along +y), each in the middle of four grid
+    points, so they need no room outside the grid and cannot be taken for
+    grid marks. The triangle is scalene: its image in a scan tells a turned
+    sheet from an upside-down or a mirrored one.
+
+    Parameters
+    ----------
+    points : (N, 2) array_like
+        The grid [mm].
+    spacing : float, optional
+        Its spacing [mm]; default the median nearest-neighbour distance.
+
+    Returns
+    -------
+    fiducials : (3, 2) ndarray [mm], in the order corner, long arm, short arm.
+    """
+    p = np.asarray(points, dtype=float)[:, :2]
+    if spacing is None:
+        spacing = float(np.median(cKDTree(p).query(p, k=2)[0][:, 1]))
+    s = float(spacing)
+    tree = cKDTree(p)
+    origin = p[np.argmin(p[:, 0] + p[:, 1])]
+    cells = p + 0.5 * s
+
+    def has_corners(c):
+        corners = c + 0.5 * s * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]])
+        return bool(np.all(tree.query(corners)[0] < 1e-6 * s))
+
+    order = np.argsort(cells[:, 0] + cells[:, 1] + 1e-6 * cells[:, 0])
+    arms = np.array([[0.0, 0.0], [2 * s, 0.0], [0.0, s]])
+    for k in order:
+        c = cells[k]
+        # one cell in from the edge, so a trimmed row never takes a corner away
+        if all(has_corners(c + a) for a in arms) and has_corners(c - np.array([s, 0.0])) and \
+                has_corners(c - np.array([0.0, s])):
+            return c + arms
+    raise ValueError(f"the grid ({len(p)} points, spacing {s:g} mm, corner near ({origin[0]:.1f}, {origin[1]:.1f})) "
+                     "is too small to hold the L of orientation marks; use a larger grid")
 
 
 class ScanError(ValueError):
@@ -119,16 +164,10 @@ def _nearest_standard(dpi: float) -> int:
 
 def _as_grey(image) -> np.ndarray:
     img = np.asarray(image)
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    if img.ndim != 2:
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)):
         raise ScanError(f"the scan must be a 2-D greyscale image, got an array of shape {img.shape}; "
                         "scan in greyscale or read the file with cv2.IMREAD_GRAYSCALE")
-    if img.dtype == np.uint16:
-        img = (img // 257).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise ScanError(f"the scan must be 8- or 16-bit greyscale, got dtype {img.dtype}")
-    return img
+    return gray8(img, "the scan", error=ScanError, integer_only=True)
 
 
 # ---------------------------------------------------------------------------- detection
@@ -810,7 +849,7 @@ def match_marks(detected, nominal, fiducials=None, *, rotate: int = 0, scanner_c
     nominal : (N, 2) array_like
         The grid points the tool-path aimed at, machine frame [mm].
     fiducials : (3, 2) array_like, optional
-        The orientation marks [mm]; default :func:`pkmcal.workflow.engraving.engraving_fiducials` of ``nominal``.
+        The orientation marks [mm]; default :func:`engraving_fiducials` of ``nominal``.
     rotate : {0, 90, 180, 270}
         Accept a scan turned by this much (counter-clockwise, as seen in the
         image) from the expected placement, e.g. 180 for an upside-down one.
@@ -856,8 +895,6 @@ def match_marks(detected, nominal, fiducials=None, *, rotate: int = 0, scanner_c
         spacing = float(np.median(cKDTree(nom).query(nom, k=2)[0][:, 1]))
     s = float(spacing)
     if fiducials is None:
-        from pkmcal.workflow.engraving import engraving_fiducials
-
         fiducials = engraving_fiducials(nom, s)
     fid = np.asarray(fiducials, dtype=float).reshape(-1, 2)
     if len(fid) != 3:

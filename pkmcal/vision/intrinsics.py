@@ -4,7 +4,7 @@ The x-y measurement needs a calibrated pinhole camera (paper, section 2.2): once
 the images are undistorted, the homography from the chessboard corners removes
 the perspective, and no hand-eye calibration is needed. The intrinsics come
 from photos of a chessboard taken from varied angles (:func:`calibrate_camera`);
-on the simulator, :func:`render_calibration_views` renders such photos with the
+on the simulator, :func:`pkmcal.sim.camera.render_calibration_views` renders such photos with the
 same renderer that takes the measurement images.
 
 Conventions are OpenCV's: pixel coordinates (x = column, y = row) with integer
@@ -23,8 +23,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pkmcal.common.images import gray8
+
 __all__ = ["Intrinsics", "IntrinsicsError", "calibrate_camera", "find_chessboard",
-           "chessboard_object_points", "render_calibration_views"]
+           "chessboard_object_points"]
 
 FORMAT = "pkmcal.intrinsics/1"
 _DIST_LENGTHS = (4, 5, 8, 12, 14)
@@ -253,15 +255,6 @@ def chessboard_object_points(pattern_size, square: float) -> np.ndarray:
     return obj
 
 
-def _grey(image) -> np.ndarray:
-    img = np.asarray(image)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    if img.dtype != np.uint8:
-        img = cv2.normalize(img.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    return img
-
-
 def find_chessboard(image, pattern_size, *, detector: str = "auto") -> np.ndarray | None:
     """Inner corners of a full chessboard in an image, to subpixel accuracy.
 
@@ -282,7 +275,7 @@ def find_chessboard(image, pattern_size, *, detector: str = "auto") -> np.ndarra
     """
     if detector not in ("auto", "classic", "sb"):
         raise ValueError(f"detector must be 'auto', 'classic' or 'sb', got {detector!r}")
-    grey = _grey(image)
+    grey = gray8(np.asarray(image), "the calibration image")
     size = tuple(int(n) for n in pattern_size)
     if detector in ("auto", "classic"):
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH + cv2.CALIB_CB_NORMALIZE_IMAGE
@@ -375,43 +368,3 @@ def calibrate_camera(images, pattern_size=(9, 6), square: float = 1.0, *, detect
     return Intrinsics(K=K, dist=dist.ravel(), width=size[0], height=size[1], rms=float(rms),
                       per_view_errors=tuple(np.asarray(per_view).ravel()), views=tuple(views),
                       rejected=tuple(rejected))
-
-
-def render_calibration_views(camera_spec, n_views: int = 15, pattern_size=(9, 6), square: float = 3.0,
-                             rng: np.random.Generator | None = None, *, lights=None,
-                             max_tilt: float = 35.0, fill: tuple[float, float] = (0.5, 0.85)) -> list[np.ndarray]:
-    """Photos of a small calibration chessboard taken by a simulated camera.
-
-    The same renderer as the measurement images (:mod:`pkmcal.sim.camera`), so
-    calibrating on these recovers the simulated camera's K and distortion.
-
-    Parameters
-    ----------
-    camera_spec : pkmcal.sim.camera.CameraSpec
-        The camera (intrinsics, sensor noise, blur).
-    n_views : int
-        Number of images.
-    pattern_size : (cols, rows)
-        Inner corners of the board (it has (cols+1) x (rows+1) squares and a
-        white margin of one square).
-    square : float
-        Square side [mm].
-    rng : numpy.random.Generator
-        Poses and sensor noise.
-    lights : pkmcal.sim.camera.LightSpec, optional
-        LED illumination (its uneven falloff is kept).
-    max_tilt : float
-        Largest tilt of the board about its x and y axes [deg].
-    fill : (lo, hi)
-        Range of the board's apparent size as a fraction of the image's smaller side.
-
-    Returns
-    -------
-    list of (height, width) uint8 images
-    """
-    from pkmcal.sim.camera import calibration_view_poses, render_board_view
-
-    rng = rng if rng is not None else np.random.default_rng(0)
-    poses, board = calibration_view_poses(camera_spec, n_views, pattern_size, square, rng,
-                                          max_tilt=max_tilt, fill=fill)
-    return [render_board_view(camera_spec, board, pose, rng, lights=lights) for pose in poses]

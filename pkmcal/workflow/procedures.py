@@ -22,11 +22,12 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
 from pkmcal.common.atomic import atomic_write
-from pkmcal.drivers.base import CompensatedMachine, IndicatorError, Rig
+from pkmcal.drivers.base import CompensatedMachine, DeviceError, IndicatorError, Rig
 from pkmcal.drivers.safety import SafeCompensatedMachine
 from pkmcal.session import Session
 from pkmcal.workspace import CircularGrid, cycle_plan
@@ -140,10 +141,7 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
     up = np.array([0.0, 0.0, s.retreat])
     t_start = rig.clock.now()
     try:
-        if todo:
-            machine.home()
-        for phase, cycle, direction, seq, point in tqdm(todo, disable=not progress, desc=f"{kind} scan",
-                                                         unit="pt"):
+        for phase, cycle, direction, seq, point in _stops(machine, todo, progress, kind):
             p = points[point]
             # The datum is always touched without compensation: it is the zero of
             # the machine frame, the same one the calibration scan was referenced to.
@@ -161,6 +159,17 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
         raise
     _close_scan(session, rig.clock.now() - t_start, finished=True)
     return session
+
+
+def _stops(machine, todo, progress: bool, kind: str):
+    """The remaining stops ``(phase, cycle, direction, seq, point)`` of a scan, behind a progress bar.
+
+    The machine is homed once, before the first stop, and only if any stop is left: a resumed
+    session that is already complete does not move the machine.
+    """
+    if todo:
+        machine.home()
+    yield from tqdm(todo, disable=not progress, desc=f"{kind} scan", unit="pt")
 
 
 def _open_scan(rig: Rig, session_path, grid: CircularGrid, plan: list, columns: list, kind: str, resume: bool,
@@ -250,8 +259,6 @@ def xy_plan(grid: CircularGrid, cycles: int, directions: str) -> list[tuple]:
 
 
 def _write_png(path, image, compression: int) -> None:
-    import cv2
-
     # Huffman-only: the images are sensor-noisy, so deflate's matching gains little and costs time.
     ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression),
                                            cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
@@ -311,10 +318,7 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
             session.append(row)
 
     try:
-        if todo:
-            machine.home()
-        for phase, cycle, direction, seq, point in tqdm(todo, disable=not progress, desc=f"{kind} scan",
-                                                         unit="pt"):
+        for phase, cycle, direction, seq, point in _stops(machine, todo, progress, kind):
             p = points[point]
             machine.move_to(p)
             machine.wait_until_stopped()
@@ -386,8 +390,6 @@ def take_image_pair(machine, camera, settings: XYScanSettings | None = None, *, 
 
 
 def _grab(camera, where, which: str) -> np.ndarray:
-    from pkmcal.drivers.base import DeviceError
-
     at = ""
     if where is not None:
         point, p = where

@@ -30,21 +30,27 @@ without pyplot and never print.
 
 from __future__ import annotations
 
+import html
 import itertools
 import json
+import textwrap
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
 import cv2
+import ipywidgets as w
 import numpy as np
+from IPython.display import display
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.images import gray8, read_image
 from pkmcal.session import Session
 from pkmcal.vision.corners import Corners, DetectionFailure, detect_corners_opencv, detect_corners_paper
 from pkmcal.vision.measure import LocalMeasurement, measure_point
+from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results
 
 __all__ = ["PointReview", "review_point", "rectify", "draw_review", "review_quality", "ReviewFlags",
            "ReviewBrowser", "REVIEW_FORMAT"]
@@ -111,16 +117,6 @@ class PointReview:
         return stored if stored else self.failure
 
 
-def _read_grey(path: Path) -> np.ndarray | None:
-    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
-    if data is None or data.size == 0:
-        return None
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-    if img is not None and img.ndim == 3:
-        img = img[..., 0]
-    return img
-
-
 def review_point(session_path, point: int, cycle: int = 0, *, intrinsics=None, square: float = 10.0,
                  detector: str = "opencv", locator: str = "weighted", image_axes: str = "x+y-",
                  results=None) -> PointReview:
@@ -150,7 +146,6 @@ def review_point(session_path, point: int, cycle: int = 0, *, intrinsics=None, s
     KeyError
         The session has no stop at this point and cycle (the message lists what it has).
     """
-    from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results
 
     root = Path(session_path)
     rec = Session.load(root).records()
@@ -167,8 +162,8 @@ def review_point(session_path, point: int, cycle: int = 0, *, intrinsics=None, s
         r = results[(results["point"] == int(point)) & (results["cycle"] == int(cycle))]
         if not r.empty:
             result = r.iloc[-1].to_dict()
-    laser = _read_grey(root / str(row["laser_png"]))
-    led = _read_grey(root / str(row["led_png"]))
+    laser, led = (read_image(root / str(row[key])) for key in ("laser_png", "led_png"))
+    laser, led = (gray8(img) if img is not None and img.ndim == 3 else img for img in (laser, led))
     review = PointReview(point=int(point), cycle=int(cycle),
                          commanded=row[["x", "y", "z"]].to_numpy(float), laser=laser, led=led, result=result,
                          detector=detector, locator=locator, square=float(square), intrinsics=intrinsics)
@@ -410,8 +405,6 @@ def draw_review(review: PointReview, *, fig: Figure | None = None, px_per_mm: fl
 
 
 def _wrap(text: str, width: int) -> str:
-    import textwrap
-
     return "\n".join(textwrap.fill(part, width) for part in text.split("\n"))
 
 
@@ -459,9 +452,15 @@ class ReviewFlags:
 
     Examples
     --------
-    >>> flags = ReviewFlags(tmp / "review.json", session="data/sample_xy_images")  # doctest: +SKIP
-    >>> flags.flag(3, "spot smeared on an edge")                                     # doctest: +SKIP
-    >>> load_xy_maps("data/sample_xy_images", exclude=flags.points)                  # doctest: +SKIP
+    >>> import tempfile
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> flags = ReviewFlags(Path(tmp.name) / "review.json", session="data/sample_xy_images")
+    >>> flags.flag(3, "spot smeared on an edge")            # written to the file at once
+    >>> flags.points                                        # for load_xy_maps(session, exclude=flags.points)
+    [3]
+    >>> ReviewFlags(Path(tmp.name) / "review.json").notes    # read back, as a reopened notebook does
+    {3: 'spot smeared on an edge'}
+    >>> tmp.cleanup()
     """
 
     def __init__(self, path, session=None):
@@ -558,9 +557,6 @@ class ReviewBrowser:
 
     def __init__(self, session_path, flags: ReviewFlags, *, intrinsics=None, square: float = 10.0,
                  detector: str = "opencv", locator: str = "weighted", image_axes: str = "x+y-"):
-        import ipywidgets as w
-
-        from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results
 
         self.session_path = Path(session_path)
         self.flags = flags
@@ -632,9 +628,6 @@ class ReviewBrowser:
 
     def show(self, point: int | None = None, cycle: int | None = None) -> Figure:
         """Draw a stop (default: the one selected) into the figure and the output widget; returns the figure."""
-        import html
-
-        from IPython.display import display
 
         self._quiet = True
         try:
@@ -658,8 +651,6 @@ class ReviewBrowser:
         return self.figure
 
     def _ipython_display_(self):
-        from IPython.display import display
-
         if self.review is None:
             self.show()
         display(self.widget)

@@ -18,14 +18,19 @@ import os
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.images import read_image
 from pkmcal.errormap import ErrorMap, _robust_keep
 from pkmcal.session import Session
+from pkmcal.vision.corners import DetectionFailure
 from pkmcal.vision.datum import RigidTransform, fit_rigid, unwrap_squares
+from pkmcal.vision.intrinsics import Intrinsics
+from pkmcal.vision.measure import measure_point
 from pkmcal.workspace import CircularGrid
 
 __all__ = ["RESULT_COLUMNS", "process_xy_session", "process_pair", "xy_error_maps", "load_xy_results"]
@@ -36,15 +41,6 @@ RESULT_COLUMNS = ["point", "cycle", "direction", "seq", "x", "y", "z", "frac_u",
 RESULTS_FILE = "xy_results.csv"
 
 
-def _read_grey(path: Path):
-    import cv2
-
-    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
-    if data is None or data.size == 0:
-        return None
-    return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-
-
 def process_pair(root: str, row: dict, options: dict) -> dict:
     """Measure one stored image pair; never raises for a bad image (flags it).
 
@@ -53,9 +49,6 @@ def process_pair(root: str, row: dict, options: dict) -> dict:
     root : session folder; row : the session record; options : measure_point
         keyword arguments plus ``intrinsics`` (dict or None) and ``expected_shape``.
     """
-    from pkmcal.vision.corners import DetectionFailure
-    from pkmcal.vision.intrinsics import Intrinsics
-    from pkmcal.vision.measure import measure_point
 
     out = {k: row[k] for k in ("point", "cycle", "direction", "seq", "x", "y", "z")}
     out.update({"frac_u": np.nan, "frac_v": np.nan, "square_white": "", "n_corners": 0, "reproj_rms_px": np.nan,
@@ -63,7 +56,7 @@ def process_pair(root: str, row: dict, options: dict) -> dict:
                 "locator": options.get("locator", ""), "flag": "", "reason": ""})
     imgs = []
     for key in ("laser_png", "led_png"):
-        img = _read_grey(Path(root) / row[key])
+        img = read_image(Path(root) / row[key])
         if img is None:
             out.update(flag="corrupt_image", reason=f"{row[key]}: missing, empty or not a readable PNG")
             return out

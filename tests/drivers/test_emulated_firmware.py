@@ -17,7 +17,7 @@ from pkmcal.drivers.safety import Envelope
 from pkmcal.workflow.procedures import XYScanSettings, ZScanSettings, run_xy_scan, run_z_scan
 from pkmcal.session import Session
 from pkmcal.sim import SimWorld
-from pkmcal.sim.camera import camera_for_world
+from pkmcal.drivers.sim import camera_for_world
 from pkmcal.workspace import CircularGrid
 
 

@@ -263,7 +263,7 @@ def fast(text):
 
 def test_open_a_real_rig_over_emulated_devices(tmp_path, emulators):
     from pkmcal.drivers import DigimaticIndicator, EnvelopeError, GcodeController
-    from pkmcal.sim.camera import camera_for_world
+    from pkmcal.drivers.sim import camera_for_world
 
     world, fw, ind = emulators
     path = write(tmp_path, fast(REAL))

@@ -13,16 +13,16 @@ from PIL import Image
 
 from pkmcal.export import plots
 from pkmcal.export.plots import (
-                                 figure_6,
-                                 figure_7,
-                                 figure_deviation,
-                                 plot_deviation_map,
-                                 plot_deviation_surface,
-                                 plot_fitted_surface,
-                                 plot_histogram,
-                                 publication_style,
-                                 save_figure,
-                                 )
+    figure_6,
+    figure_7,
+    figure_deviation,
+    plot_deviation_map,
+    plot_deviation_surface,
+    plot_fitted_surface,
+    plot_histogram,
+    publication_style,
+    save_figure,
+)
 
 RADIUS = 127.49
 SPACING = 10.0

@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 
 from pkmcal.drivers.base import Camera, DeviceError
 from pkmcal.sim import MachineSpec, SimWorld
-from pkmcal.sim.camera import (BoardSpec, CameraPose, CameraSpec, LightSpec, SimCamera, camera_for_world)
+from pkmcal.drivers.sim import SimCamera, camera_for_world
+from pkmcal.sim.camera import BoardSpec, CameraPose, CameraSpec, LightSpec
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
 
 S = BoardSpec().square

@@ -6,9 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pkmcal.sim.camera import CameraSpec
-from pkmcal.vision.intrinsics import (Intrinsics, IntrinsicsError, calibrate_camera, find_chessboard,
-                                      render_calibration_views)
+from pkmcal.sim.camera import CameraSpec, render_calibration_views
+from pkmcal.vision.intrinsics import Intrinsics, IntrinsicsError, calibrate_camera, find_chessboard
 
 REAL = Path("/work/shared/realdata/chessboard/Barry-Liang__stereoCalibrate")
 PATTERN = (9, 6)

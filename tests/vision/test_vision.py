@@ -15,15 +15,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pkmcal.sim import SimWorld
-from pkmcal.sim.camera import CameraSpec, LightSpec, camera_for_world
+from pkmcal.sim.camera import CameraSpec, LightSpec
+from pkmcal.drivers.sim import camera_for_world
 from pkmcal.vision.corners import (
-                                   FAILURE_REASONS,
-                                   DetectionFailure,
-                                   _label_lattice,
-                                   detect_corners_opencv,
-                                   detect_corners_paper,
-                                   parse_image_axes,
-                                   )
+    FAILURE_REASONS,
+    DetectionFailure,
+    _label_lattice,
+    detect_corners_opencv,
+    detect_corners_paper,
+    parse_image_axes,
+)
 from pkmcal.vision.measure import measure_point
 from pkmcal.vision.spot import locate_spot_threshold, locate_spot_weighted
 

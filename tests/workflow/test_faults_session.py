@@ -29,7 +29,7 @@ from pkmcal.drivers.controller import FirmwareError
 from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan, xy_plan, z_plan
 from pkmcal.session import Session
 from pkmcal.sim import SimWorld
-from pkmcal.sim.camera import camera_for_world
+from pkmcal.drivers.sim import camera_for_world
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid
 
 ROOT = Path(__file__).resolve().parents[2]

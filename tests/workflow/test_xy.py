@@ -174,7 +174,8 @@ def test_board_print_scale_is_corrected_from_the_rulers(tmp_path):
     """Ground truth: a board printed 3 % short in y (the paper's) makes the uncorrected map
     wrong by ~3 % of y; entering the ruler's scale per axis removes it."""
     from pkmcal.sim import OracleCompensation
-    from pkmcal.sim.camera import BoardSpec, camera_for_world
+    from pkmcal.sim.camera import BoardSpec
+    from pkmcal.drivers.sim import camera_for_world
     from pkmcal.vision.datum import fit_rigid
 
     rig = open_sim_rig("paper_like")
@@ -206,7 +207,8 @@ def test_measurement_does_not_depend_on_the_loose_camera_pose():
     2 degrees at every stop) the spot is located as well as with a rigid mount."""
     import dataclasses
 
-    from pkmcal.sim.camera import CameraSpec, camera_for_world
+    from pkmcal.sim.camera import CameraSpec
+    from pkmcal.drivers.sim import camera_for_world
     from pkmcal.vision.measure import measure_point
 
     errors = {}
@@ -232,7 +234,8 @@ def test_a_dim_spot_on_a_black_square_is_found_under_room_light():
     """Ground truth: with a weaker laser and more room light, white squares in the laser
     image outshine a spot on a black square; the LED image predicts the board's share of
     the laser image, and the spot is still found, and found right."""
-    from pkmcal.sim.camera import LightSpec, camera_for_world
+    from pkmcal.sim.camera import LightSpec
+    from pkmcal.drivers.sim import camera_for_world
     from pkmcal.vision.measure import measure_point
 
     rig = open_sim_rig("paper_like")
@@ -292,7 +295,8 @@ def test_a_spot_lost_in_room_light_is_refused_not_misplaced():
     """Ground truth: with a laser too weak for the room light, spots on black squares are
     lost in the board's light; the measurement then says so (spot_not_found) instead of
     returning a patch of white square a few mm away."""
-    from pkmcal.sim.camera import LightSpec, camera_for_world
+    from pkmcal.sim.camera import LightSpec
+    from pkmcal.drivers.sim import camera_for_world
     from pkmcal.vision.corners import DetectionFailure
     from pkmcal.vision.measure import measure_point
 

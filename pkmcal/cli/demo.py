@@ -1,0 +1,41 @@
+"""``pkmcal demo``: calibrate the simulated machine in z, x and y end to end and write a results folder."""
+
+from __future__ import annotations
+
+from pkmcal.studies.demo import run_demo
+
+__all__ = ["add_parser"]
+
+
+def _demo(args) -> int:
+    protocol = "paper" if args.paper else "quick" if args.quick else "default"
+    result = run_demo(args.out, machine=args.machine, protocol=protocol, spacing=args.spacing,
+                      cycles=args.cycles, seed=args.seed, xy=not args.no_xy, keep_images=args.keep_images,
+                      resume=args.resume, progress=not args.no_progress, engrave=not args.no_engraving)
+    print(f"results written to {result.out}/ (read summary.md first)")
+    t = result.table2
+    for _, r in t.iterrows():
+        print(f"  {r.setup:12s}  {r.direction}  {r.stage:6s}  {r.scheme:9s}  mean {r.mean_abs:.4f} mm  max {r.max_abs:.4f} mm"
+              f"  ({r.points} points)")
+    return 0
+
+
+def add_parser(sub) -> None:
+    """Register ``pkmcal demo`` on the subparsers of the main parser."""
+    d = sub.add_parser("demo", help="calibrate the simulated machine in z, x and y end to end and write a results folder")
+    d.add_argument("--out", default="pkmcal-demo", help="results folder (default: ./pkmcal-demo)")
+    d.add_argument("--machine", default="paper_like", help="preset name or machine TOML file (default: paper_like)")
+    g = d.add_mutually_exclusive_group()
+    g.add_argument("--paper", action="store_true", help="the paper's protocol: 5 mm grid, 6 cycles, 2.5 mm verification")
+    g.add_argument("--quick", action="store_true", help="coarse grid, one cycle: well under a minute")
+    d.add_argument("--spacing", type=float, help="calibration grid spacing [mm] (verification: half of it)")
+    d.add_argument("--cycles", type=int, help="number of measurement cycles")
+    d.add_argument("--seed", type=int, help="noise seed (default: the machine's)")
+    d.add_argument("--no-xy", action="store_true", help="z calibration only (no camera-laser x-y step)")
+    d.add_argument("--no-engraving", action="store_true",
+                   help="skip the engraving verification (engraved and scanned sheets, Figures 8 and 9)")
+    d.add_argument("--keep-images", action="store_true",
+                   help="keep the verification runs' images (about 0.5 MB a point; the calibration scan's are kept)")
+    d.add_argument("--resume", action="store_true", help="continue the sessions of an interrupted run in --out")
+    d.add_argument("--no-progress", action="store_true", help="no progress bars")
+    d.set_defaults(func=_demo)
