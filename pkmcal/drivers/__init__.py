@@ -20,6 +20,7 @@ from pkmcal.drivers.moonraker import MoonrakerController
 from pkmcal.drivers.rig import HardwareRig, RigConfig, RigFileError, is_rig_file, load_rig_file
 from pkmcal.drivers.safety import CorrectionError, Envelope, EnvelopeError, SafeCompensatedMachine, check_compensation
 from pkmcal.drivers.sim import SimClock, SimIndicator, SimMachine, open_sim_rig
+from pkmcal.sim.spec import MachineSpec, preset_names
 
 
 def open_rig(spec="sim", *, seed: int | None = None, transports: dict | None = None) -> Rig:
@@ -52,8 +53,6 @@ def open_rig(spec="sim", *, seed: int | None = None, transports: dict | None = N
     DeviceError
         A device of a real rig cannot be opened.
     """
-    from pkmcal.sim.spec import MachineSpec, preset_names
-
     if isinstance(spec, RigConfig):
         return spec.open(seed=seed, transports=transports)
     if isinstance(spec, (str, Path)) and not isinstance(spec, MachineSpec):

@@ -25,7 +25,9 @@ import math
 import re
 import sys
 
+import cv2
 import numpy as np
+from serial.tools import list_ports
 
 from pkmcal.drivers.base import DeviceError
 
@@ -33,16 +35,9 @@ __all__ = ["OpenCVCamera", "Picamera2Camera", "list_cameras", "list_serial_ports
            "backend_id"]
 
 
-def _cv2():
-    import cv2
-
-    return cv2
-
-
 def backend_id(backend) -> int:
     """OpenCV capture backend: an int (``cv2.CAP_V4L2``) or a name ("v4l2", "any", "dshow", "msmf",
     "gstreamer", "avfoundation")."""
-    cv2 = _cv2()
     if backend is None:
         return cv2.CAP_V4L2 if sys.platform.startswith("linux") else cv2.CAP_ANY
     if isinstance(backend, str):
@@ -59,7 +54,6 @@ MANUAL_EXPOSURE = {"v4l2": 1.0, "dshow": 0.25, "msmf": 0.25, "any": 0.25}
 
 
 def _default_manual_exposure(backend: int) -> float:
-    cv2 = _cv2()
     names = {cv2.CAP_V4L2: "v4l2", cv2.CAP_DSHOW: "dshow", cv2.CAP_MSMF: "msmf"}
     return MANUAL_EXPOSURE[names.get(backend, "any")]
 
@@ -109,7 +103,6 @@ class OpenCVCamera:
                  backend=None, exposure: float | None = None, gain: float | None = None,
                  focus: float | None = None, white_balance: float | None = None, auto_off=AUTO,
                  manual_exposure: float | None = None, flush: int = 4, tolerance: float = 0.5, capture=None):
-        cv2 = _cv2()
         self.source = index_or_path
         self.backend = backend_id(backend)
         self.flush = int(flush)
@@ -141,7 +134,6 @@ class OpenCVCamera:
         self.settings = {"exposure": exposure, "gain": gain, "focus": focus, "white_balance": white_balance}
 
     def _backend_name(self) -> str:
-        cv2 = _cv2()
         for n in ("CAP_V4L2", "CAP_ANY", "CAP_DSHOW", "CAP_MSMF", "CAP_GSTREAMER", "CAP_FFMPEG", "CAP_AVFOUNDATION",
                   *dir(cv2)):
             if n.startswith("CAP_") and not n.startswith("CAP_PROP") and getattr(cv2, n) == self.backend:
@@ -161,7 +153,6 @@ class OpenCVCamera:
                               f"ignored the setting{hint}")
 
     def _configure(self, width, height, exposure, gain, focus, white_balance) -> None:
-        cv2 = _cv2()
         cap = self.capture
         if (width is None) != (height is None):
             raise ValueError(f"{self._name}: give both width and height, or neither")
@@ -214,7 +205,6 @@ class OpenCVCamera:
         DeviceError
             No frame after one retry, or a frame of another size or type.
         """
-        cv2 = _cv2()
         if self.capture is None:
             raise DeviceError(f"{self._name}: the camera is closed")
         for _ in range(self.flush):
@@ -293,7 +283,7 @@ class Picamera2Camera:
                  camera=None):
         if camera is None:
             try:
-                from picamera2 import Picamera2
+                from picamera2 import Picamera2   # optional: only on a Raspberry Pi (python3-picamera2)
             except ImportError:
                 raise DeviceError("the picamera2 camera driver needs the 'picamera2' package (Raspberry Pi OS: "
                                   "sudo apt install python3-picamera2, and a virtual environment made with "
@@ -415,7 +405,6 @@ def list_cameras(max_index: int = 8, *, open_them: bool = True) -> list[dict]:
 
 def _probe(index: int) -> dict:
     try:
-        cv2 = _cv2()
         cap = cv2.VideoCapture(index, backend_id(None))
         try:
             if not cap.isOpened():
@@ -436,10 +425,6 @@ def list_serial_ports() -> list[dict]:
     list of dict
         ``{"device", "description", "hwid"}`` per port; empty when there are none.
     """
-    try:
-        from serial.tools import list_ports
-    except ImportError:  # pragma: no cover - pyserial is a dependency
-        return []
     try:
         ports = list_ports.comports()
     except Exception:

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from functools import reduce
 
 import numpy as np
+import serial
 
 from pkmcal.common.checks import non_negative, positive
 from pkmcal.drivers.base import DeviceError
@@ -601,8 +602,6 @@ class GcodeController(GcodeMachine):
         **kwargs
             As the constructor (``dialect=``, ``envelope=``, ...).
         """
-        import serial
-
         try:
             transport = serial.serial_for_url(url_or_port, baudrate=int(baudrate), timeout=_POLL)
         except (serial.SerialException, OSError, ValueError) as exc:

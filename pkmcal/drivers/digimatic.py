@@ -34,8 +34,9 @@ from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
+import serial
 
-from pkmcal.drivers.base import IndicatorError
+from pkmcal.drivers.base import DeviceError, IndicatorError
 
 __all__ = ["DigimaticIndicator", "EmulatedDigimatic", "DIGIMATIC_FAULTS", "DEFAULT_REPLY_PATTERN",
            "open_serial"]
@@ -63,10 +64,6 @@ def open_serial(url_or_port: str, *, baudrate: int, timeout: float, what: str):
     DeviceError
         The port cannot be opened; the message names it (``what``: the device).
     """
-    import serial
-
-    from pkmcal.drivers.base import DeviceError
-
     try:
         return serial.serial_for_url(str(url_or_port), baudrate=int(baudrate), bytesize=serial.EIGHTBITS,
                                      parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE, timeout=timeout,
@@ -272,8 +269,6 @@ class DigimaticIndicator:
 
     def _exchange(self) -> bytes:
         """Flush stale input, send the request, return the reply line (up to ``\\r`` or ``\\n``)."""
-        import serial
-
         t = self._transport()
         try:
             reset = getattr(t, "reset_input_buffer", None)
@@ -516,7 +511,7 @@ class EmulatedDigimatic:
         After a ``disconnect`` fault the pty is closed (like an unplugged USB
         adapter): the path does not come back.
         """
-        import tty
+        import tty   # optional: POSIX only (tty needs termios), and only the emulator needs it
 
         master, slave = os.openpty()
         tty.setraw(slave)

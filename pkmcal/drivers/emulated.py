@@ -41,6 +41,7 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 
 from pkmcal.drivers.controller import PLACEHOLDERS, checksum, get_dialect, parse_outputs, template_regex
+from pkmcal.sim.world import EnvelopeError as SimEnvelopeError
 
 __all__ = ["EmulatedFirmware", "Faults", "FakeMoonraker"]
 
@@ -453,8 +454,6 @@ class EmulatedFirmware:
         speed = self.feedrate / 60.0 if self.feedrate else None
         machine = target - self._offset
         if self.world is not None:
-            from pkmcal.sim.world import EnvelopeError as SimEnvelopeError
-
             try:
                 duration = self.world.move(machine, speed)
             except SimEnvelopeError as exc:
@@ -505,7 +504,7 @@ class EmulatedFirmware:
     # ------------------------------------------------------------------ serving byte streams
     def serve_pty(self) -> str:
         """Serve on a new pseudo-terminal; returns the device path for ``serial.Serial``."""
-        import tty
+        import tty   # optional: POSIX only (tty needs termios), and only the pseudo-terminal needs it
 
         master, slave = os.openpty()
         tty.setraw(slave)

@@ -60,7 +60,14 @@ from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
 from pkmcal.common.tomlfile import read_toml
-from pkmcal.drivers.base import DeviceError, Rig
+from pkmcal.drivers.base import Camera, DeviceError, Rig
+from pkmcal.drivers.camera import OpenCVCamera, Picamera2Camera, backend_id
+from pkmcal.drivers.controller import GcodeController, parse_outputs
+from pkmcal.drivers.digimatic import DigimaticIndicator
+from pkmcal.drivers.moonraker import MoonrakerController
+from pkmcal.drivers.safety import Envelope
+from pkmcal.drivers.sim import open_sim_rig
+from pkmcal.sim.spec import preset_names
 
 __all__ = ["RigConfig", "RigFileError", "HardwareRig", "load_rig_file", "is_rig_file", "RIG_SCHEMA",
            "MACHINE_DRIVERS"]
@@ -313,8 +320,6 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
             raise RigFileError(f"{src}: section [{extra[0]}] is for real rigs (backend = \"real\"); a simulated "
                                "rig takes only [rig] with machine_spec and seed")
         spec = rig.get("machine_spec", "paper_like")
-        from pkmcal.sim.spec import preset_names
-
         if spec not in preset_names() and not Path(spec).is_absolute():
             spec = str(p.parent / spec)
         return RigConfig(path=p, name=rig["name"], backend="sim", description=rig.get("description", ""),
@@ -357,16 +362,11 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
             raise RigFileError(f"{src}: section [machine.outputs]: field '{name}' must be a string, a whole "
                                f"number or a table, got {value!r}")
     if "outputs" in m:
+        dialect = "klipper" if m["driver"] == "moonraker" else m["driver"]
         try:
-            from pkmcal.drivers.controller import parse_outputs
-        except ImportError:  # pragma: no cover - the G-code driver is part of the package
-            parse_outputs = None
-        if parse_outputs is not None:
-            dialect = "klipper" if m["driver"] == "moonraker" else m["driver"]
-            try:
-                parse_outputs(dialect, dict(m["outputs"]))
-            except ValueError as exc:
-                raise RigFileError(f"{src}: section [machine.outputs]: {exc}") from None
+            parse_outputs(dialect, dict(m["outputs"]))
+        except ValueError as exc:
+            raise RigFileError(f"{src}: section [machine.outputs]: {exc}") from None
     if not 0 <= m.get("decimals", 3) <= 6:
         raise RigFileError(f"{src}: section [machine]: field 'decimals' must be between 0 and 6, got "
                            f"{m['decimals']}")
@@ -406,8 +406,6 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
                 raise RigFileError(f"{src}: section [camera]: field 'auto_off': unknown automatic {a!r}; use "
                                    "\"exposure\", \"white_balance\", \"focus\"")
         if "backend" in cam:
-            from pkmcal.drivers.camera import backend_id
-
             try:
                 backend_id(cam["backend"])
             except ValueError as exc:
@@ -450,8 +448,6 @@ class HardwareRig(Rig):
 
 
 def _open_sim(cfg: RigConfig, seed) -> Rig:
-    from pkmcal.drivers.sim import open_sim_rig
-
     seed = cfg.seed if seed is None else seed
     rig = open_sim_rig(cfg.machine_spec, seed=seed)
     rig.name = cfg.name
@@ -470,8 +466,6 @@ def _describe(dev, fallback: dict) -> dict:
 
 
 def _open_real(cfg: RigConfig, transports: dict) -> HardwareRig:
-    from pkmcal.drivers.safety import Envelope
-
     unknown = [k for k in transports if k not in ("machine", "indicator", "camera")]
     if unknown:
         raise ValueError(f"transports: unknown device {unknown[0]!r}; use 'machine', 'indicator' or 'camera'")
@@ -529,14 +523,10 @@ def _open_machine(m: dict, env, transport):
     if "outputs" in m:
         kw["outputs"] = dict(m["outputs"])
     if m["driver"] == "moonraker":
-        from pkmcal.drivers.moonraker import MoonrakerController
-
         if "api_key" in m:
             kw["api_key"] = m["api_key"]
         # a string overrides the URL; an object is an open MoonrakerTransport
         return MoonrakerController(m["url"] if transport is None else transport, envelope=env, **kw)
-    from pkmcal.drivers.controller import GcodeController
-
     for k in ("line_numbers", "max_resends", "boot_wait"):
         if k in m:
             kw[k] = m[k]
@@ -548,8 +538,6 @@ def _open_machine(m: dict, env, transport):
 
 
 def _open_indicator(ind: dict, transport):
-    from pkmcal.drivers.digimatic import DigimaticIndicator
-
     kw = {k: ind[k] for k in ("reply_pattern", "unit", "sign", "timeout", "retries", "travel", "resolution",
                               "check_decimals") if k in ind}
     if "request" in ind:
@@ -565,23 +553,17 @@ def _unescape(text: str) -> str:
 
 
 def _open_camera(cam: dict | None, transport):
-    from pkmcal.drivers.base import Camera
-
     if transport is not None and not isinstance(transport, str) and isinstance(transport, Camera) \
             and not hasattr(transport, "isOpened"):
         return transport   # a ready Camera (e.g. a SimCamera in tests)
     if cam is None:
         raise ValueError("a camera transport was given but the file has no [camera]")
     if cam["driver"] == "picamera2":
-        from pkmcal.drivers.camera import Picamera2Camera
-
         kw = {k: cam[k] for k in ("exposure_us", "gain", "lens_position", "camera_num", "flush") if k in cam}
         if "colour_gains" in cam:
             kw["colour_gains"] = tuple(cam["colour_gains"])
         return Picamera2Camera(width=cam["width"], height=cam["height"],
                                camera=None if isinstance(transport, str) else transport, **kw)
-    from pkmcal.drivers.camera import OpenCVCamera
-
     kw = {k: cam[k] for k in ("width", "height", "backend", "exposure", "gain", "focus", "white_balance",
                               "manual_exposure", "flush", "tolerance") if k in cam}
     if "auto_off" in cam:

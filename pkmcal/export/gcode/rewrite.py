@@ -645,7 +645,7 @@ def compensate_lines(lines: Iterable[str], compensation, *, tolerance: float = D
     arcs : {"segment", "refuse"}
         Turn G2/G3 into compensated G1 segments, or refuse them.
     home_position : (3,) floats or None
-        Machine position after G28 [mm]; None: unknown (see the module notes).
+        Machine position after G28 [mm]; None: unknown (see the notes of :mod:`pkmcal.export.gcode`).
     bare_g92 : {"refuse", "zero", "ignore"}
         Meaning of a G92 without axes.
     source : str
@@ -670,7 +670,7 @@ def compensate_lines(lines: Iterable[str], compensation, *, tolerance: float = D
     Raises
     ------
     GcodeError
-        (a ValueError) naming the line, for the inputs listed in the module notes.
+        (a ValueError) naming the line, for the inputs listed in the notes of :mod:`pkmcal.export.gcode`.
     """
     comp = _Compensator(compensation, tolerance=tolerance, extrapolate=extrapolate, arcs=arcs,
                         home_position=home_position, bare_g92=bare_g92, source=source, header=header,
