@@ -14,15 +14,15 @@ from pkmcal.compensation import Compensation, Region
 from pkmcal.drivers import open_sim_rig
 from pkmcal.fitting import PolynomialFitter
 from pkmcal.export.gcode import (
-                                 HEADER_TAG,
-                                 CompensateReport,
-                                 GcodeError,
-                                 GcodeState,
-                                 compensate_file,
-                                 compensate_lines,
-                                 iter_moves,
-                                 run_gcode,
-                                 )
+    HEADER_TAG,
+    CompensateReport,
+    GcodeError,
+    GcodeState,
+    compensate_file,
+    compensate_lines,
+    iter_moves,
+    run_gcode,
+)
 from pkmcal.sim import OracleCompensation
 from pkmcal.workspace import CircularGrid
 
