@@ -82,11 +82,13 @@ from pathlib import Path
 import numpy as np
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.compensation import Compensation
 from pkmcal.errormap import ErrorMap
-from pkmcal.fitting.base import Fitter
-from pkmcal.fitting.grid import _infer_spacing
+from pkmcal.fitting.base import Fitter, check_range
+from pkmcal.fitting.lattice import infer_spacing
 from pkmcal.fitting.mesh import (RRF_EDGE_EPSILON, KlipperMeshFitter, RRFMeshFitter, klipper_algorithm, klipper_pad,
                                  nodes_from_data)
+from pkmcal.workspace import CircularGrid
 
 __all__ = ["FirmwareMapError", "FirmwareMesh", "read_rrf_heightmap", "read_klipper_mesh", "klipper_profiles",
            "read_firmware_mesh", "load_firmware_map", "mesh_error_map", "fitter_from_mesh",
@@ -111,7 +113,6 @@ _RRF_LABELS = (
 _KLIPPER_KEYS = ("version", "points", "x_count", "y_count", "mesh_x_pps", "mesh_y_pps", "algo", "tension",
                  "min_x", "max_x", "min_y", "max_y")
 _KLIPPER_PROFILE_VERSION = 1
-_MAX_NAMED = 5
 
 
 class FirmwareMapError(ValueError):
@@ -634,8 +635,6 @@ def mesh_error_map(mesh: FirmwareMesh) -> ErrorMap:
 
 def _circular_grid(mesh: FirmwareMesh) -> dict | None:
     """A CircularGrid dict whose points are exactly the measured nodes (round beds), else None."""
-    from pkmcal.workspace import CircularGrid
-
     if not mesh.params.get("round_bed"):
         return None
     nx, ny = len(mesh.x), len(mesh.y)
@@ -705,8 +704,6 @@ def fitter_from_mesh(mesh, *, profile: str | None = None, format: str | None = N
 
 
 def _source_kind(source):
-    from pkmcal.compensation import Compensation
-
     if isinstance(source, FirmwareMesh):
         source = mesh_error_map(source)
     if isinstance(source, Compensation):
@@ -741,16 +738,6 @@ def _default_ranges(kind, src, x_range, y_range):
     else:
         raise ValueError("a bare Fitter has no extent: pass x_range=(min, max) and y_range=(min, max) [mm]")
     return (x_range or auto[0]), (y_range or auto[1])
-
-
-def _check_range(r, name):
-    try:
-        lo, hi = (float(v) for v in r)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (min, max) [mm], got {r!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
-        raise ValueError(f"{name} must be two finite numbers with min < max [mm], got {r!r}")
-    return lo, hi
 
 
 def _sample(kind, src, xs, ys, *, extrapolate: bool) -> tuple[np.ndarray, int]:
@@ -838,11 +825,11 @@ def write_rrf_heightmap(path, source, *, x_range=None, y_range=None, spacing=Non
     """
     kind, src = _source_kind(source)
     xr, yr = _default_ranges(kind, src, x_range, y_range)
-    xr, yr = _check_range(xr, "x_range"), _check_range(yr, "y_range")
+    xr, yr = check_range(xr, "x_range"), check_range(yr, "y_range")
     if spacing is None:
         if kind == "errormap":
             # Nodes on the measured lattice: the smallest multiple of its spacing within RRF's limits.
-            s = _infer_spacing(src.points[src.usable, :2])
+            s = infer_spacing(src.points[src.usable, :2])
             k = 1
             while True:
                 nx = math.floor((xr[1] - xr[0]) / (k * s) + 1e-9) + 1
@@ -980,14 +967,14 @@ def write_klipper_mesh(path, source, *, profile: str = "pkmcal", x_count: int | 
                          f"(BED_MESH_PROFILE LOAD=NAME takes one word), got {profile!r}")
     kind, src = _source_kind(source)
     xr, yr = _default_ranges(kind, src, x_range, y_range)
-    xr = tuple(round(v, 6) for v in _check_range(xr, "x_range"))
-    yr = tuple(round(v, 6) for v in _check_range(yr, "y_range"))
+    xr = tuple(round(v, 6) for v in check_range(xr, "x_range"))
+    yr = tuple(round(v, 6) for v in check_range(yr, "y_range"))
     for nm, c in (("x_count", x_count), ("y_count", y_count)):
         if c is not None and (isinstance(c, bool) or int(c) != c or c < 3):
             raise ValueError(f"{nm} must be a whole number >= 3 (Klipper's minimum), got {c!r}")
     if x_count is None:
         if kind == "errormap":
-            s = _infer_spacing(src.points[src.usable, :2])
+            s = infer_spacing(src.points[src.usable, :2])
             counts = []
             for lo, hi in (xr, yr):
                 n_int = int(round((hi - lo) / s))

@@ -28,7 +28,8 @@ from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
-from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.base import (Fitter, as_points, check_scheme, evaluate_finite, json_float, require_field,
+                                 residual_stats)
 
 __all__ = ["GaussianProcessFitter", "GP_KERNELS", "farthest_point_subset"]
 
@@ -165,10 +166,12 @@ class GaussianProcessFitter(Fitter):
     def is_fitted(self) -> bool:
         return self._L is not None
 
-    def __repr__(self) -> str:
-        state = (f"fitted, l={self.length_scale_:.4g} mm, s={self.signal_std_:.3g} mm, "
-                 f"noise={self.noise_std_:.3g} mm" if self.is_fitted else "not fitted")
-        return f"GaussianProcessFitter(kernel={self.kernel!r}) [{state}]"
+    def _repr_args(self) -> str:
+        return f"kernel={self.kernel!r}"
+
+    def _fitted_summary(self) -> str:
+        return (f"fitted, l={self.length_scale_:.4g} mm, s={self.signal_std_:.3g} mm, "
+                f"noise={self.noise_std_:.3g} mm")
 
     # -- likelihood -----------------------------------------------------------
 
@@ -280,32 +283,19 @@ class GaussianProcessFitter(Fitter):
 
     # -- fit / predict --------------------------------------------------------
 
-    def fit(self, points, values) -> "GaussianProcessFitter":
-        """Estimate the hyper-parameters and condition the process on the data.
+    def _fit_requirements(self) -> tuple[int, str]:
+        return 3, "Gaussian-process regression"
 
-        Parameters
-        ----------
-        points : (N, 2) array_like
-            x-y positions [mm].
-        values : (N,) array_like
-            Deviation at each point [mm].
-
-        Returns
-        -------
-        self
-        """
-        pts, vals = check_fit_inputs(points, values, 3, "Gaussian-process regression")
+    def _fit(self, pts: np.ndarray, vals: np.ndarray) -> None:
+        """Estimate the hyper-parameters and condition the process on the data."""
         n_given = len(pts)
         if self.max_points is not None and len(pts) > self.max_points:
             keep = farthest_point_subset(pts, self.max_points)
             pts, vals = pts[keep], vals[keep]
         ell, s2, n2, lml = self._hyperparameters(pts, vals)
         self._condition(pts, vals, ell, s2, n2)
-        resid = self.predict(pts) - vals
-        self.result_ = {"rms_residual": float(np.sqrt(np.mean(resid ** 2))),
-                        "max_residual": float(np.max(np.abs(resid))), "n_points": int(n_given),
+        self.result_ = {**residual_stats(self.predict(pts) - vals), "n_points": int(n_given),
                         "n_train": int(len(pts)), "log_marginal_likelihood": lml, "jitter": self._jitter}
-        return self
 
     def _condition(self, pts: np.ndarray, vals: np.ndarray, ell: float, s2: float, n2: float,
                    jitters=(0.0, 1e-10, 1e-8, 1e-6, 1e-4)) -> None:
@@ -346,15 +336,11 @@ class GaussianProcessFitter(Fitter):
     def _cross(self, p: np.ndarray) -> np.ndarray:
         return self._s2 * _correlation(self.kernel, cdist(p, self.points_), self.length_scale_)
 
-    def predict(self, points) -> np.ndarray:
-        """Posterior mean, (M,) [mm] at (M, 2) points [mm] (NaN for non-finite rows)."""
-        self._check_fitted()
-        pts = as_points(points)
-        out = np.full(len(pts), np.nan)
-        ok = np.flatnonzero(np.isfinite(pts).all(axis=1))
-        for s in range(0, len(ok), _CHUNK):
-            idx = ok[s:s + _CHUNK]
-            out[idx] = self.mean_ + self._cross(pts[idx]) @ self._alpha
+    def _evaluate(self, pts: np.ndarray) -> np.ndarray:
+        """Posterior mean [mm]."""
+        out = np.empty(len(pts))
+        for s in range(0, len(pts), _CHUNK):
+            out[s:s + _CHUNK] = self.mean_ + self._cross(pts[s:s + _CHUNK]) @ self._alpha
         return out
 
     def predict_std(self, points, include_noise: bool = False) -> np.ndarray:
@@ -364,19 +350,20 @@ class GaussianProcessFitter(Fitter):
         ``include_noise`` adds the measurement noise (the spread of a new reading).
         """
         self._check_fitted()
-        pts = as_points(points)
-        out = np.full(len(pts), np.nan)
-        ok = np.flatnonzero(np.isfinite(pts).all(axis=1))
+        return evaluate_finite(as_points(points), lambda p: self._std(p, include_noise))
+
+    def _std(self, pts: np.ndarray, include_noise: bool) -> np.ndarray:
+        """Posterior standard deviation [mm] at (K, 2) finite points [mm]."""
+        out = np.empty(len(pts))
         s2 = self._s2
-        for s in range(0, len(ok), _CHUNK):
-            idx = ok[s:s + _CHUNK]
-            ks = self._cross(pts[idx])
+        for s in range(0, len(pts), _CHUNK):
+            ks = self._cross(pts[s:s + _CHUNK])
             v = solve_triangular(self._L, ks.T, lower=True, check_finite=False)
             var = s2 - np.einsum("ij,ij->j", v, v)
             var += (1.0 - ks @ self._u) ** 2 / self._one_kinv_one
             if include_noise:
                 var += self._n2
-            out[idx] = np.sqrt(np.clip(var, 0.0, None))
+            out[s:s + _CHUNK] = np.sqrt(np.clip(var, 0.0, None))
         return out
 
     def to_dict(self) -> dict:
@@ -396,10 +383,7 @@ class GaussianProcessFitter(Fitter):
     @classmethod
     def from_dict(cls, d: dict) -> "GaussianProcessFitter":
         """Rebuild; a fitted one is conditioned again with its stored hyper-parameters."""
-        where = "Gaussian-process fitter"
-        scheme = require_field(d, "scheme", where)
-        if scheme != cls.name:
-            raise ValueError(f"{where}: expected scheme {cls.name!r}, got {scheme!r}")
+        where = check_scheme(d, cls.name, "Gaussian-process fitter")
         f = cls(kernel=d.get("kernel", "matern52"), length_scale=d.get("length_scale"), noise=d.get("noise"),
                 optimize=d.get("optimize", True), max_points=d.get("max_points"),
                 opt_points=d.get("opt_points", 400), restarts=d.get("restarts", 3))

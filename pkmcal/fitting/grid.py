@@ -24,12 +24,10 @@ import numpy as np
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
-from pkmcal.fitting.base import Fitter, _format_points, as_points, check_fit_inputs, require_field
+from pkmcal.fitting.base import NodeArrayFitter, check_scheme, format_points, require_field, residual_stats
+from pkmcal.fitting.lattice import infer_spacing, lattice_indices
 
-__all__ = ["BilinearGridFitter", "BicubicGridFitter"]
-
-_LATTICE_TOL = 1e-6
-"""Allowed distance of a point from its lattice node, as a fraction of the spacing."""
+__all__ = ["GridFitter", "BilinearGridFitter", "BicubicGridFitter"]
 
 _FILL_NEIGHBOURS = 16
 _FAR_NEIGHBOURS = 4
@@ -37,24 +35,17 @@ _MIN_NODES = 6
 """Distinct measured nodes needed: the degree-2 fill has 6 coefficients."""
 
 
-def _infer_spacing(pts: np.ndarray) -> float:
-    diffs = []
-    for c in range(2):
-        u = np.sort(pts[:, c])
-        d = np.diff(u)
-        # Coordinates meant to be equal differ by rounding noise; a relative
-        # threshold on the extent separates that from real lattice steps.
-        tol = 1e-9 * max(float(u[-1] - u[0]), np.finfo(float).tiny)
-        diffs.append(d[d > tol])
-    diffs = np.concatenate(diffs)
-    if diffs.size == 0:
-        raise ValueError("cannot infer the lattice spacing: all points have the same coordinates; "
-                         "pass spacing= (and origin=) explicitly")
-    return float(diffs.min())
+class GridFitter(NodeArrayFitter):
+    """The lattice handling the grid fitters share: the node array, its fill, clamping, storage.
 
-
-class _GridFitter(Fitter):
-    """Shared lattice handling of the grid fitters."""
+    Fitting needs the points on the lattice ``origin + (i, j) * spacing``
+    (several points at one node are averaged) and at least 6 distinct nodes
+    (for the degree-2 fill of the unmeasured ones, see the module docstring).
+    Positions outside the node rectangle are clamped to its edge. Subclasses
+    interpolate in the filled node array; parameters and attributes are those
+    of :class:`BilinearGridFitter`. ``isinstance(f, GridFitter)`` tells a
+    scheme whose data must lie on a lattice.
+    """
 
     name = "grid"
     _min_axis_nodes = 2
@@ -78,58 +69,35 @@ class _GridFitter(Fitter):
         self.measured_: np.ndarray | None = None
         self.result_: dict | None = None
 
-    def __repr__(self) -> str:
-        state = (f"fitted, {self.nodes_.shape[0]}x{self.nodes_.shape[1]} nodes at {self.spacing_} mm"
-                 if self.is_fitted else "not fitted")
-        return f"{type(self).__name__}(spacing={self.spacing}, origin={self.origin}) [{state}]"
+    def _repr_args(self) -> str:
+        return f"spacing={self.spacing}, origin={self.origin}"
 
-    @property
-    def is_fitted(self) -> bool:
-        return self.nodes_ is not None
+    def _fitted_summary(self) -> str:
+        return f"fitted, {self.nodes_.shape[0]}x{self.nodes_.shape[1]} nodes at {self.spacing_} mm"
 
-    @property
-    def node_x(self) -> np.ndarray:
-        """(ni,) x coordinates of the node columns (first axis of ``nodes_``) [mm]."""
-        self._check_fitted()
-        return self.origin[0] + (self.index_origin_[0] + np.arange(self.nodes_.shape[0])) * self.spacing_
-
-    @property
-    def node_y(self) -> np.ndarray:
-        """(nj,) y coordinates of the node rows (second axis of ``nodes_``) [mm]."""
-        self._check_fitted()
-        return self.origin[1] + (self.index_origin_[1] + np.arange(self.nodes_.shape[1])) * self.spacing_
+    def _node_coordinates(self, axis: int) -> np.ndarray:
+        # nodes_[i, j]: the first axis is x.
+        n = self.nodes_.shape[axis]
+        return self.origin[axis] + (self.index_origin_[axis] + np.arange(n)) * self.spacing_
 
     def _lattice_indices(self, pts: np.ndarray, spacing: float, inferred: bool) -> np.ndarray:
-        f = (pts - np.asarray(self.origin)) / spacing
-        ij = np.rint(f)
-        bad = np.flatnonzero((np.abs(f - ij) > _LATTICE_TOL).any(axis=1))
+        ij, on = lattice_indices(pts, spacing, self.origin)
+        bad = np.flatnonzero(~on)
         if bad.size:
             how = "inferred as the smallest positive coordinate difference" if inferred else "given"
             raise ValueError(
                 f"{bad.size} point(s) are not on the lattice origin + (i, j) * spacing with spacing "
-                f"{spacing:.9g} mm ({how}) and origin {self.origin} mm: {_format_points(bad, pts)}; "
+                f"{spacing:.9g} mm ({how}) and origin {self.origin} mm: {format_points(bad, pts)}; "
                 "pass spacing= and origin= matching the measurement grid")
-        return ij.astype(np.int64)
+        return ij
 
-    def fit(self, points, values) -> "_GridFitter":
-        """Build and fill the node array.
+    def _fit_requirements(self) -> tuple[int, str]:
+        return _MIN_NODES, f"{self.name} grid interpolation"
 
-        Parameters
-        ----------
-        points : (N, 2) array_like
-            x-y positions [mm] on the lattice ``origin + (i, j) * spacing``.
-            Several points at one node are averaged.
-        values : (N,) array_like
-            Deviation at each point [mm].
-
-        Returns
-        -------
-        self
-        """
-        what = f"{self.name} grid interpolation"
-        pts, vals = check_fit_inputs(points, values, _MIN_NODES, what)
+    def _fit(self, pts: np.ndarray, vals: np.ndarray) -> None:
+        """Build and fill the node array."""
         inferred = self.spacing is None
-        spacing = _infer_spacing(pts) if inferred else self.spacing
+        spacing = infer_spacing(pts) if inferred else self.spacing
         ij = self._lattice_indices(pts, spacing, inferred)
 
         lo = ij.min(axis=0) - 1
@@ -143,6 +111,7 @@ class _GridFitter(Fitter):
         measured = counts > 0
         n_measured = int(measured.sum())
         if n_measured < _MIN_NODES:
+            what = self._fit_requirements()[1]
             raise ValueError(f"too few points: {what} needs at least {_MIN_NODES} distinct lattice nodes "
                              f"(for the degree-2 fill of unmeasured nodes), got {n_measured}")
         nodes = np.zeros(ni * nj)
@@ -155,10 +124,8 @@ class _GridFitter(Fitter):
         self.nodes_ = nodes
         self.measured_ = measured.reshape(ni, nj)
         self._build()
-        resid = self.predict(pts) - vals
         self.result_ = {
-            "rms_residual": float(np.sqrt(np.mean(resid ** 2))),
-            "max_residual": float(np.max(np.abs(resid))),
+            **residual_stats(self.predict(pts) - vals),
             "n_points": int(pts.shape[0]),
             "n_nodes": int(ni * nj),
             "n_measured_nodes": n_measured,
@@ -166,7 +133,6 @@ class _GridFitter(Fitter):
             "spacing": float(spacing),
             "spacing_inferred": bool(inferred),
         }
-        return self
 
     def _fill(self, measured: np.ndarray, nodes: np.ndarray, ni: int, nj: int) -> np.ndarray:
         """Values at the unmeasured nodes (flat order), see the class docstring."""
@@ -206,35 +172,12 @@ class _GridFitter(Fitter):
     def _build(self) -> None:
         """Prepare evaluation after ``nodes_`` is set (fit or from_dict)."""
 
-    def _node_coords(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Fractional node coordinates clamped to the node rectangle, and the finite-row mask."""
-        ok = np.isfinite(pts).all(axis=1)
-        p = pts[ok]
-        fi = (p[:, 0] - self.origin[0]) / self.spacing_ - self.index_origin_[0]
-        fj = (p[:, 1] - self.origin[1]) / self.spacing_ - self.index_origin_[1]
+    def _evaluate(self, pts: np.ndarray) -> np.ndarray:
+        # Fractional node coordinates, clamped to the node rectangle: edge values are held.
+        fi = (pts[:, 0] - self.origin[0]) / self.spacing_ - self.index_origin_[0]
+        fj = (pts[:, 1] - self.origin[1]) / self.spacing_ - self.index_origin_[1]
         ni, nj = self.nodes_.shape
-        return np.clip(fi, 0, ni - 1), np.clip(fj, 0, nj - 1), ok
-
-    def predict(self, points) -> np.ndarray:
-        """Interpolate in the node array.
-
-        Parameters
-        ----------
-        points : (M, 2) array_like
-            x-y positions [mm]. Positions outside the node rectangle are clamped
-            to its edge; rows with non-finite coordinates give NaN.
-
-        Returns
-        -------
-        values : (M,) ndarray
-            Deviation [mm].
-        """
-        self._check_fitted()
-        pts = as_points(points)
-        fi, fj, ok = self._node_coords(pts)
-        out = np.full(pts.shape[0], np.nan)
-        out[ok] = self._interp(fi, fj)
-        return out
+        return self._interp(np.clip(fi, 0, ni - 1), np.clip(fj, 0, nj - 1))
 
     def _interp(self, fi: np.ndarray, fj: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -251,11 +194,8 @@ class _GridFitter(Fitter):
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "_GridFitter":
-        where = f"{cls.name} grid fitter"
-        scheme = require_field(d, "scheme", where)
-        if scheme != cls.name:
-            raise ValueError(f"{where}: expected scheme {cls.name!r}, got {scheme!r}")
+    def from_dict(cls, d: dict) -> "GridFitter":
+        where = check_scheme(d, cls.name, f"{cls.name} grid fitter")
         f = cls(spacing=d.get("spacing"), origin=d.get("origin", (0.0, 0.0)))
         if d.get("nodes") is None:
             return f
@@ -285,7 +225,7 @@ class _GridFitter(Fitter):
         return f
 
 
-class BilinearGridFitter(_GridFitter):
+class BilinearGridFitter(GridFitter):
     """Bilinear interpolation over the 4 neighbouring lattice nodes.
 
     Reproduces any function a + b x + c y + d x y exactly, including in the
@@ -327,7 +267,7 @@ class BilinearGridFitter(_GridFitter):
                 + t * ((1 - u) * n[i + 1, j] + u * n[i + 1, j + 1]))
 
 
-class BicubicGridFitter(_GridFitter):
+class BicubicGridFitter(GridFitter):
     """Interpolating bicubic spline through the lattice nodes.
 
     Uses :class:`scipy.interpolate.RectBivariateSpline` (kx = ky = 3, s = 0)

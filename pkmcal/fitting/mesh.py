@@ -6,7 +6,9 @@ commanded x-y. The two fitters here reproduce that interpolation, so a
 firmware's own map (read with :mod:`pkmcal.export.firmware`) can be evaluated as a
 compensation, and so the error of "what the firmware would make of our
 measurements" can be compared with the other schemes on the same data. Both
-follow the :class:`~pkmcal.fitting.Fitter` interface.
+follow the :class:`~pkmcal.fitting.Fitter` interface: they are fitted to Δz^d [mm]
+at measured points in any layout (a circular grid is fine), and ``predict`` gives
+the z [mm] the firmware adds at a commanded x-y.
 
 Fitting from measurements (scattered points, e.g. a circular grid): every
 mesh node takes the value of the nearest measured point closer than
@@ -66,10 +68,11 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
-from pkmcal.fitting.grid import _infer_spacing
+from pkmcal.fitting.base import (Fitter, NodeArrayFitter, check_range, check_scheme, json_float, require_field,
+                                 residual_stats)
+from pkmcal.fitting.lattice import infer_spacing
 
-__all__ = ["RRFMeshFitter", "KlipperMeshFitter", "klipper_upsample_matrix", "klipper_algorithm"]
+__all__ = ["RRFMeshFitter", "KlipperMeshFitter", "klipper_upsample_matrix", "klipper_algorithm", "bilinear_lookup"]
 
 RRF_EDGE_EPSILON = 0.01
 """RRF clamps positions to ``last node - 0.01 mm`` on each axis [mm]."""
@@ -95,15 +98,8 @@ def _pair(value, name: str, *, positive: bool = True) -> tuple[float, float] | N
 
 
 def _range(value, name: str) -> tuple[float, float] | None:
-    if value is None:
-        return None
-    try:
-        lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (min, max) [mm], got {value!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
-        raise ValueError(f"{name} must be two finite numbers with min < max [mm], got {value!r}")
-    return lo, hi
+    """A mesh extent (min, max) [mm] as :func:`~pkmcal.fitting.base.check_range` checks it, or None."""
+    return None if value is None else check_range(value, name)
 
 
 def _check_tolerance(tolerance) -> float:
@@ -170,9 +166,50 @@ def _as_values(values, shape_name: str, where: str) -> np.ndarray:
 
 
 def _residual_summary(fitter: Fitter, pts: np.ndarray, vals: np.ndarray) -> dict:
-    resid = fitter.predict(pts) - vals
-    return {"rms_residual": float(np.sqrt(np.mean(resid ** 2))), "max_residual": float(np.max(np.abs(resid))),
-            "n_points": int(pts.shape[0])}
+    return {**residual_stats(fitter.predict(pts) - vals), "n_points": int(pts.shape[0])}
+
+
+def bilinear_lookup(table: np.ndarray, points: np.ndarray, start, step) -> np.ndarray:
+    """Bilinear interpolation in a rectangular node table, the cell index and fraction clamped.
+
+    This is Klipper's ``ZMesh.calc_z`` (and its arithmetic, in double
+    precision): outside the table the edge values are held. RepRapFirmware's
+    lookup is the same after clamping the position (:class:`RRFMeshFitter`).
+
+    Parameters
+    ----------
+    table : (ny, nx) ndarray
+        Node values [mm], at least 2 x 2; ``table[j, i]`` sits at
+        ``(start[0] + i * step[0], start[1] + j * step[1])`` (rows = y).
+    points : (M, 2) ndarray
+        Finite x-y positions [mm].
+    start : (float, float)
+        Position of ``table[0, 0]`` (x, y) [mm].
+    step : (float, float)
+        Node spacing (x, y) [mm], positive.
+
+    Returns
+    -------
+    (M,) ndarray
+        Interpolated values [mm].
+
+    Examples
+    --------
+    >>> table = np.array([[0.0, 1.0], [2.0, 3.0]])
+    >>> bilinear_lookup(table, np.array([[5.0, 5.0], [-1.0, 20.0]]), (0.0, 0.0), (10.0, 10.0)).tolist()
+    [1.5, 2.0]
+    """
+    ny, nx = table.shape
+    cells = []
+    for c, lo, dist, cnt in ((0, start[0], step[0], nx), (1, start[1], step[1], ny)):
+        v = points[:, c]
+        i = np.clip(np.floor((v - lo) / dist).astype(np.int64), 0, cnt - 2)
+        t = np.clip((v - (lo + dist * i)) / dist, 0.0, 1.0)
+        cells.append((i, t))
+    (i, t), (j, u) = cells
+    z0 = (1 - t) * table[j, i] + t * table[j, i + 1]
+    z1 = (1 - t) * table[j + 1, i] + t * table[j + 1, i + 1]
+    return (1 - u) * z0 + u * z1
 
 
 def _nan_list(a: np.ndarray) -> list:
@@ -229,7 +266,7 @@ def rrf_plane_fill(xs: np.ndarray, ys: np.ndarray, values: np.ndarray, has_value
     return out
 
 
-class RRFMeshFitter(Fitter):
+class RRFMeshFitter(NodeArrayFitter):
     """RepRapFirmware's height map: bilinear on a rectangular mesh, unprobed nodes from a plane.
 
     See the module docstring for the firmware behaviour reproduced.
@@ -288,51 +325,29 @@ class RRFMeshFitter(Fitter):
         self.spacing_: tuple[float, float] | None = None
         self.result_: dict | None = None
 
-    def __repr__(self) -> str:
-        state = (f"fitted, {self.nodes_.shape[1]}x{self.nodes_.shape[0]} nodes, "
-                 f"{int(self.probed_.sum())} probed" if self.is_fitted else "not fitted")
-        return f"RRFMeshFitter(spacing={self.spacing}, radius={self.radius}) [{state}]"
+    def _repr_args(self) -> str:
+        return f"spacing={self.spacing}, radius={self.radius}"
 
-    @property
-    def is_fitted(self) -> bool:
-        return self.nodes_ is not None
+    def _fitted_summary(self) -> str:
+        return f"fitted, {self.nodes_.shape[1]}x{self.nodes_.shape[0]} nodes, {int(self.probed_.sum())} probed"
 
-    @property
-    def node_x(self) -> np.ndarray:
-        """(nx,) node x coordinates [mm]."""
-        self._check_fitted()
-        return self.x_min_ + np.arange(self.nodes_.shape[1]) * self.spacing_[0]
+    def _node_coordinates(self, axis: int) -> np.ndarray:
+        # nodes_[j, i]: rows are y, as in heightmap.csv.
+        start = (self.x_min_, self.y_min_)[axis]
+        return start + np.arange(self.nodes_.shape[1 - axis]) * self.spacing_[axis]
 
-    @property
-    def node_y(self) -> np.ndarray:
-        """(ny,) node y coordinates [mm]."""
-        self._check_fitted()
-        return self.y_min_ + np.arange(self.nodes_.shape[0]) * self.spacing_[1]
+    def _fit_requirements(self) -> tuple[int, str]:
+        return 3, "an RRF mesh"
 
-    def fit(self, points, values) -> "RRFMeshFitter":
+    def _fit(self, pts: np.ndarray, vals: np.ndarray) -> None:
         """Take node values from the measured points and fill the rest like RRF.
 
-        Parameters
-        ----------
-        points : (N, 2) array_like
-            Measured x-y positions [mm] (any layout; a circular grid is fine).
-        values : (N,) array_like
-            Deviation Δz^d at each point [mm] (the value the firmware adds to z).
-
-        Returns
-        -------
-        self
-
-        Raises
-        ------
-        ValueError
-            Bad inputs, a mesh with fewer than 2 nodes on an axis, or fewer than
-            3 probed nodes not on one line.
+        Raises a ValueError for a mesh with fewer than 2 nodes on an axis, or
+        fewer than 3 probed nodes not on one line.
         """
-        pts, vals = check_fit_inputs(points, values, 3, "an RRF mesh")
         spacing = self.spacing
         if spacing is None:
-            s = _infer_spacing(pts)
+            s = infer_spacing(pts)
             spacing = (s, s)
         xr = self.x_range or (float(pts[:, 0].min()), float(pts[:, 0].max()))
         yr = self.y_range or (float(pts[:, 1].min()), float(pts[:, 1].max()))
@@ -350,7 +365,6 @@ class RRFMeshFitter(Fitter):
         self._set_nodes(xr[0], yr[0], spacing, z, probed)
         self.result_ = {**_residual_summary(self, pts, vals), "n_nodes": int(nx * ny),
                         "n_probed_nodes": int(probed.sum()), "spacing": list(spacing)}
-        return self
 
     @classmethod
     def from_nodes(cls, x_min: float, y_min: float, spacing, values, has_value=None, *, radius=None,
@@ -395,36 +409,14 @@ class RRFMeshFitter(Fitter):
         self.x_min_, self.y_min_ = float(x_min), float(y_min)
         self.spacing_ = (float(spacing[0]), float(spacing[1]))
 
-    def predict(self, points) -> np.ndarray:
-        """RRF's ``GetInterpolatedHeightError``: clamp, then bilinear.
-
-        Parameters
-        ----------
-        points : (M, 2) array_like
-            Commanded x-y [mm]; rows with non-finite coordinates give NaN.
-
-        Returns
-        -------
-        (M,) ndarray
-            The z the firmware adds [mm].
-        """
-        self._check_fitted()
-        pts = as_points(points)
-        out = np.full(pts.shape[0], np.nan)
-        ok = np.isfinite(pts).all(axis=1)
-        n = self.nodes_
-        ny, nx = n.shape
-        fr = []
-        for c, lo, step, cnt in ((0, self.x_min_, self.spacing_[0], nx), (1, self.y_min_, self.spacing_[1], ny)):
-            last = lo + (cnt - 1) * step
-            v = np.clip(pts[ok, c], lo, last - self.edge_epsilon)
-            f = (v - lo) / step
-            i = np.clip(np.floor(f).astype(np.int64), 0, cnt - 2)
-            fr.append((i, f - i))
-        (i, t), (j, u) = fr
-        out[ok] = (n[j, i] * (1 - t) * (1 - u) + n[j, i + 1] * t * (1 - u)
-                   + n[j + 1, i] * (1 - t) * u + n[j + 1, i + 1] * t * u)
-        return out
+    def _evaluate(self, pts: np.ndarray) -> np.ndarray:
+        """RRF's ``GetInterpolatedHeightError``: clamp to [first node, last node - edge_epsilon], then bilinear."""
+        start = (self.x_min_, self.y_min_)
+        clamped = np.empty_like(pts)
+        for c, cnt in ((0, self.nodes_.shape[1]), (1, self.nodes_.shape[0])):
+            last = start[c] + (cnt - 1) * self.spacing_[c]
+            clamped[:, c] = np.clip(pts[:, c], start[c], last - self.edge_epsilon)
+        return bilinear_lookup(self.nodes_, clamped, start, self.spacing_)
 
     def to_dict(self) -> dict:
         d = {"scheme": self.name, "spacing": None if self.spacing is None else list(self.spacing),
@@ -441,10 +433,7 @@ class RRFMeshFitter(Fitter):
 
     @classmethod
     def from_dict(cls, d: dict) -> "RRFMeshFitter":
-        where = "RRF mesh fitter"
-        scheme = require_field(d, "scheme", where)
-        if scheme != cls.name:
-            raise ValueError(f"{where}: expected scheme {cls.name!r}, got {scheme!r}")
+        where = check_scheme(d, cls.name, "RRF mesh fitter")
         f = cls(spacing=d.get("spacing"), x_range=d.get("x_range"), y_range=d.get("y_range"),
                 radius=d.get("radius"), tolerance=d.get("tolerance", 0.5),
                 edge_epsilon=d.get("edge_epsilon", RRF_EDGE_EPSILON))
@@ -602,7 +591,7 @@ def klipper_pad(values: np.ndarray, probed: np.ndarray) -> np.ndarray:
     return out
 
 
-class KlipperMeshFitter(Fitter):
+class KlipperMeshFitter(NodeArrayFitter):
     """Klipper's bed mesh: nodes upsampled by ``mesh_pps``, bilinear lookup, edges held.
 
     See the module docstring for the firmware behaviour reproduced.
@@ -682,53 +671,31 @@ class KlipperMeshFitter(Fitter):
         self.pps_: tuple[int, int] | None = None
         self.result_: dict | None = None
 
-    def __repr__(self) -> str:
-        state = (f"fitted, {self.nodes_.shape[1]}x{self.nodes_.shape[0]} nodes, {self.algo_}, pps {self.pps_}"
-                 if self.is_fitted else "not fitted")
-        return f"KlipperMeshFitter(x_count={self.x_count}, y_count={self.y_count}, algo={self.algo}) [{state}]"
+    def _repr_args(self) -> str:
+        return f"x_count={self.x_count}, y_count={self.y_count}, algo={self.algo}"
 
-    @property
-    def is_fitted(self) -> bool:
-        return self.mesh_ is not None
+    def _fitted_summary(self) -> str:
+        return f"fitted, {self.nodes_.shape[1]}x{self.nodes_.shape[0]} nodes, {self.algo_}, pps {self.pps_}"
 
-    @property
-    def node_x(self) -> np.ndarray:
-        """(nx,) node x coordinates [mm]."""
-        self._check_fitted()
-        return np.linspace(self.x_min_, self.x_max_, self.nodes_.shape[1])
+    def _node_coordinates(self, axis: int) -> np.ndarray:
+        # nodes_[j, i]: rows are y, as in Klipper's profile; _set_mesh sets nodes_ and mesh_ together.
+        lo, hi = ((self.x_min_, self.x_max_), (self.y_min_, self.y_max_))[axis]
+        return np.linspace(lo, hi, self.nodes_.shape[1 - axis])
 
-    @property
-    def node_y(self) -> np.ndarray:
-        """(ny,) node y coordinates [mm]."""
-        self._check_fitted()
-        return np.linspace(self.y_min_, self.y_max_, self.nodes_.shape[0])
+    def _fit_requirements(self) -> tuple[int, str]:
+        return 3, "a Klipper mesh"
 
-    def fit(self, points, values) -> "KlipperMeshFitter":
+    def _fit(self, pts: np.ndarray, vals: np.ndarray) -> None:
         """Take node values from the measured points, pad the rest, upsample.
 
-        Parameters
-        ----------
-        points : (N, 2) array_like
-            Measured x-y positions [mm] (any layout; a circular grid is fine).
-        values : (N,) array_like
-            Deviation Δz^d [mm] (the value the firmware adds to z).
-
-        Returns
-        -------
-        self
-
-        Raises
-        ------
-        ValueError
-            Bad inputs, fewer than 3 nodes per axis, a node array Klipper's
-            rules refuse, or no node near the data.
+        Raises a ValueError for fewer than 3 nodes per axis, a node array
+        Klipper's rules refuse, or no node near the data.
         """
-        pts, vals = check_fit_inputs(points, values, 3, "a Klipper mesh")
         xr = self.x_range or (float(pts[:, 0].min()), float(pts[:, 0].max()))
         yr = self.y_range or (float(pts[:, 1].min()), float(pts[:, 1].max()))
         nx, ny = self.x_count, self.y_count if self.y_count is not None else self.x_count
         if nx is None:
-            s = _infer_spacing(pts)
+            s = infer_spacing(pts)
             nx = int(round((xr[1] - xr[0]) / s)) + 1
             ny = int(round((yr[1] - yr[0]) / s)) + 1 if self.y_count is None else self.y_count
             if nx < 3 or ny < 3:
@@ -745,7 +712,6 @@ class KlipperMeshFitter(Fitter):
         self._set_mesh(xr, yr, nodes, probed, algo, self.mesh_pps, self.tension)
         self.result_ = {**_residual_summary(self, pts, vals), "n_nodes": int(nx * ny),
                         "n_probed_nodes": int(probed.sum()), "algo": algo}
-        return self
 
     @classmethod
     def from_nodes(cls, x_range, y_range, nodes, *, mesh_pps=(2, 2), algo: str = "lagrange", tension: float = 0.2,
@@ -793,37 +759,11 @@ class KlipperMeshFitter(Fitter):
         self.algo_ = algo
         self.pps_ = (0, 0) if algo == "direct" else (int(pps[0]), int(pps[1]))
 
-    def predict(self, points) -> np.ndarray:
-        """Klipper's ``calc_z``: bilinear in the upsampled mesh, index and fraction clamped.
-
-        Parameters
-        ----------
-        points : (M, 2) array_like
-            Commanded x-y [mm]; rows with non-finite coordinates give NaN.
-
-        Returns
-        -------
-        (M,) ndarray
-            The z the firmware adds [mm].
-        """
-        self._check_fitted()
-        pts = as_points(points)
-        out = np.full(pts.shape[0], np.nan)
-        ok = np.isfinite(pts).all(axis=1)
-        m = self.mesh_
-        my, mx = m.shape
-        idx = []
-        for c, lo, hi, cnt in ((0, self.x_min_, self.x_max_, mx), (1, self.y_min_, self.y_max_, my)):
-            dist = (hi - lo) / (cnt - 1)
-            v = pts[ok, c]
-            i = np.clip(np.floor((v - lo) / dist).astype(np.int64), 0, cnt - 2)
-            t = np.clip((v - (lo + dist * i)) / dist, 0.0, 1.0)
-            idx.append((i, t))
-        (i, t), (j, u) = idx
-        z0 = (1 - t) * m[j, i] + t * m[j, i + 1]
-        z1 = (1 - t) * m[j + 1, i] + t * m[j + 1, i + 1]
-        out[ok] = (1 - u) * z0 + u * z1
-        return out
+    def _evaluate(self, pts: np.ndarray) -> np.ndarray:
+        """Klipper's ``calc_z``: bilinear in the upsampled mesh, index and fraction clamped."""
+        my, mx = self.mesh_.shape
+        step = ((self.x_max_ - self.x_min_) / (mx - 1), (self.y_max_ - self.y_min_) / (my - 1))
+        return bilinear_lookup(self.mesh_, pts, (self.x_min_, self.y_min_), step)
 
     def to_dict(self) -> dict:
         d = {"scheme": self.name, "x_count": self.x_count, "y_count": self.y_count,
@@ -840,10 +780,7 @@ class KlipperMeshFitter(Fitter):
 
     @classmethod
     def from_dict(cls, d: dict) -> "KlipperMeshFitter":
-        where = "Klipper mesh fitter"
-        scheme = require_field(d, "scheme", where)
-        if scheme != cls.name:
-            raise ValueError(f"{where}: expected scheme {cls.name!r}, got {scheme!r}")
+        where = check_scheme(d, cls.name, "Klipper mesh fitter")
         f = cls(x_count=d.get("x_count"), y_count=d.get("y_count"), x_range=d.get("x_range"),
                 y_range=d.get("y_range"), mesh_pps=d.get("mesh_pps", (2, 2)), algo=d.get("algo"),
                 tension=d.get("tension", 0.2), radius=d.get("radius"), tolerance=d.get("tolerance", 0.5))

@@ -394,8 +394,8 @@ class HybridFitter(Fitter):
         resid = vals - self.model.measured(pts)
         fitter = self._make_residual()
         resampled = False
-        from pkmcal.fitting.grid import _GridFitter
-        if isinstance(fitter, _GridFitter) and not _on_lattice(fitter, pts):
+        from pkmcal.fitting.grid import GridFitter
+        if isinstance(fitter, GridFitter) and not _on_lattice(fitter, pts):
             pts_r, resid_r = _resample_to_lattice(fitter, pts, resid)
             fitter.fit(pts_r, resid_r)
             resampled = True
@@ -453,14 +453,14 @@ class HybridFitter(Fitter):
 
 
 def _on_lattice(fitter, pts: np.ndarray) -> bool:
-    from pkmcal.fitting.grid import _LATTICE_TOL, _infer_spacing
+    from pkmcal.fitting.lattice import LATTICE_TOL, infer_spacing
 
     try:
-        spacing = fitter.spacing if fitter.spacing is not None else _infer_spacing(pts)
+        spacing = fitter.spacing if fitter.spacing is not None else infer_spacing(pts)
     except ValueError:
         return False
     f = (pts - np.asarray(fitter.origin)) / spacing
-    return bool(np.all(np.abs(f - np.rint(f)) <= _LATTICE_TOL))
+    return bool(np.all(np.abs(f - np.rint(f)) <= LATTICE_TOL))
 
 
 def _resample_to_lattice(fitter, pts: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

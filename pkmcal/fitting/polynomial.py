@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 
-from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.base import Fitter, json_float, require_field, residual_stats
 
 __all__ = ["PolynomialFitter", "monomial_exponents"]
 
@@ -29,6 +29,9 @@ def monomial_exponents(degree: int) -> list[tuple[int, int]]:
 
 class PolynomialFitter(Fitter):
     """Total-degree polynomial least-squares fit of a deviation component.
+
+    Fitting needs at least as many points as coefficients, (degree + 1)(degree + 2)/2;
+    points that do not determine them all give a RuntimeWarning.
 
     Parameters
     ----------
@@ -81,9 +84,8 @@ class PolynomialFitter(Fitter):
     def is_fitted(self) -> bool:
         return self.coefficients_ is not None
 
-    def __repr__(self) -> str:
-        state = "fitted" if self.is_fitted else "not fitted"
-        return f"PolynomialFitter(degree={self.degree}, ridge={self.ridge}) [{state}]"
+    def _repr_args(self) -> str:
+        return f"degree={self.degree}, ridge={self.ridge}"
 
     def _design(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         upow = [np.ones_like(u)]
@@ -93,22 +95,11 @@ class PolynomialFitter(Fitter):
             vpow.append(vpow[-1] * v)
         return np.column_stack([upow[i] * vpow[j] for i, j in self.exponents])
 
-    def fit(self, points, values) -> "PolynomialFitter":
-        """Least-squares fit.
+    def _fit_requirements(self) -> tuple[int, str]:
+        return self.n_terms, f"a degree-{self.degree} polynomial ({self.n_terms} coefficients)"
 
-        Parameters
-        ----------
-        points : (N, 2) array_like
-            x-y positions [mm], N >= number of coefficients.
-        values : (N,) array_like
-            Deviation at each point [mm].
-
-        Returns
-        -------
-        self : PolynomialFitter
-        """
-        what = f"a degree-{self.degree} polynomial ({self.n_terms} coefficients)"
-        pts, vals = check_fit_inputs(points, values, self.n_terms, what)
+    def _fit(self, pts: np.ndarray, vals: np.ndarray) -> None:
+        """Least-squares fit."""
         center = pts.mean(axis=0)
         scale = float(np.max(np.hypot(pts[:, 0] - center[0], pts[:, 1] - center[1])))
         if scale == 0.0:
@@ -128,36 +119,20 @@ class PolynomialFitter(Fitter):
         if rank < self.n_terms:
             warnings.warn(f"degree-{self.degree} polynomial fit is rank-deficient (rank {rank} of "
                           f"{self.n_terms}): the points do not determine all coefficients; use a lower "
-                          "degree, ridge > 0, or better-spread points", RuntimeWarning, stacklevel=2)
+                          "degree, ridge > 0, or better-spread points", RuntimeWarning, stacklevel=3)
         resid = A @ coef - vals
         cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else math.inf
         self.center_ = center
         self.scale_ = scale
         self.coefficients_ = coef
         self.result_ = {
-            "rms_residual": float(np.sqrt(np.mean(resid ** 2))),
-            "max_residual": float(np.max(np.abs(resid))),
+            **residual_stats(resid),
             "rank": int(rank),
             "condition_number": cond,
             "n_points": int(pts.shape[0]),
         }
-        return self
 
-    def predict(self, points) -> np.ndarray:
-        """Evaluate the polynomial.
-
-        Parameters
-        ----------
-        points : (M, 2) array_like
-            x-y positions [mm].
-
-        Returns
-        -------
-        values : (M,) ndarray
-            Deviation [mm].
-        """
-        self._check_fitted()
-        pts = as_points(points)
+    def _evaluate(self, pts: np.ndarray) -> np.ndarray:
         u = pts[:, 0] - self.center_[0]
         u /= self.scale_
         v = pts[:, 1] - self.center_[1]

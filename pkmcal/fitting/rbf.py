@@ -57,7 +57,7 @@ from scipy.linalg import blas, eigvalsh_tridiagonal, lapack, solve_banded, solve
 from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
-from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.base import Fitter, check_scheme, json_float, require_field, residual_stats, stored_points
 
 __all__ = ["RBFFitter", "RBF_KERNELS"]
 
@@ -481,6 +481,9 @@ class _GCV:
 class RBFFitter(Fitter):
     """Radial-basis-function interpolant or smoother of a deviation component.
 
+    Fitting needs distinct points (average repeated measurements of a point
+    first), at least one more than the polynomial has terms and at least 3.
+
     Parameters
     ----------
     kernel : str
@@ -585,32 +588,18 @@ class RBFFitter(Fitter):
     def is_fitted(self) -> bool:
         return self._interp is not None or self.coefficients_ is not None
 
-    def __repr__(self) -> str:
-        state = (f"fitted, {len(self.points_)} points, smoothing {self.smoothing_:.3g}" if self.is_fitted
-                 else "not fitted")
-        return f"RBFFitter(kernel={self.kernel!r}, smoothing={self.smoothing!r}) [{state}]"
+    def _repr_args(self) -> str:
+        return f"kernel={self.kernel!r}, smoothing={self.smoothing!r}"
 
-    def _n_required(self) -> int:
+    def _fitted_summary(self) -> str:
+        return f"fitted, {len(self.points_)} points, smoothing {self.smoothing_:.3g}"
+
+    def _fit_requirements(self) -> tuple[int, str]:
         d = self.degree_
-        return max((d + 1) * (d + 2) // 2 + 1, 3)
+        return max((d + 1) * (d + 2) // 2 + 1, 3), f"an RBF with a degree-{d} polynomial"
 
-    def fit(self, points, values) -> "RBFFitter":
-        """Fit, choosing the smoothing by GCV if asked.
-
-        Parameters
-        ----------
-        points : (N, 2) array_like
-            x-y positions [mm], distinct.
-        values : (N,) array_like
-            Deviation at each point [mm].
-
-        Returns
-        -------
-        self
-        """
-        n_req = self._n_required()
-        pts, vals = check_fit_inputs(points, values, n_req,
-                                     f"an RBF with a degree-{self.degree_} polynomial")
+    def _fit(self, pts: np.ndarray, vals: np.ndarray) -> None:
+        """Fit, choosing the smoothing by GCV if asked."""
         uniq = np.unique(pts, axis=0)
         if len(uniq) < len(pts):
             raise ValueError(f"points contain {len(pts) - len(uniq)} duplicate(s); average repeated measurements "
@@ -638,11 +627,9 @@ class RBFFitter(Fitter):
             resid = -lam * coef
         else:
             resid = self._interp(pts) - vals
-        self.result_ = {"rms_residual": float(np.sqrt(np.mean(resid ** 2))),
-                        "max_residual": float(np.max(np.abs(resid))), "n_points": int(len(pts)),
+        self.result_ = {**residual_stats(resid), "n_points": int(len(pts)),
                         "smoothing": float(lam), "epsilon": float(eps),
                         "symmetry_blocks": None if system is None else int(system.group_order), **info}
-        return self
 
     def _choose_smoothing(self, gcv: _GCV, eps: float) -> tuple[float, dict]:
         cands = self.candidates if self.candidates is not None else _DEFAULT_RELATIVE * abs(gcv.scale)
@@ -686,27 +673,6 @@ class RBFFitter(Fitter):
         self._frame = _poly_frame(pts)
         self._centres = pts * eps
 
-    def predict(self, points) -> np.ndarray:
-        """Evaluate the fitted RBF.
-
-        Parameters
-        ----------
-        points : (M, 2) array_like
-            x-y positions [mm].
-
-        Returns
-        -------
-        values : (M,) ndarray
-            Deviation [mm]; NaN for non-finite coordinates.
-        """
-        self._check_fitted()
-        pts = as_points(points)
-        out = np.full(len(pts), np.nan)
-        ok = np.isfinite(pts).all(axis=1)
-        if ok.any():
-            out[ok] = self._evaluate(pts[ok])
-        return out
-
     def _evaluate(self, pts: np.ndarray) -> np.ndarray:
         if self._interp is not None:
             return self._interp(pts)
@@ -736,24 +702,13 @@ class RBFFitter(Fitter):
     def from_dict(cls, d: dict) -> "RBFFitter":
         """Rebuild. A fitted one takes its stored coefficients (identical predictions); one saved without
         them (older files, or ``neighbors``) is refitted with its stored smoothing and epsilon."""
-        where = "RBF fitter"
-        scheme = require_field(d, "scheme", where)
-        if scheme != cls.name:
-            raise ValueError(f"{where}: expected scheme {cls.name!r}, got {scheme!r}")
+        where = check_scheme(d, cls.name, "RBF fitter")
         f = cls(kernel=d.get("kernel", "thin_plate_spline"), smoothing=d.get("smoothing", "cv"),
                 epsilon=d.get("epsilon"), degree=d.get("degree"), neighbors=d.get("neighbors"),
                 candidates=d.get("candidates"))
         if d.get("points") is None:
             return f
-        try:
-            pts = np.asarray(d["points"], dtype=float)
-            vals = np.asarray(require_field(d, "values", where), dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{where}: fields 'points' and 'values' must be numeric arrays: {exc}") from None
-        if pts.ndim != 2 or pts.shape[1] != 2 or vals.shape != (len(pts),):
-            raise ValueError(f"{where}: 'points' must be (n, 2) and 'values' (n,), got {pts.shape} and {vals.shape}")
-        if not (np.isfinite(pts).all() and np.isfinite(vals).all()):
-            raise ValueError(f"{where}: 'points' and 'values' must be finite")
+        pts, vals = stored_points(d, where)
         lam = require_field(d, "fitted_smoothing", where)
         eps = require_field(d, "fitted_epsilon", where)
         if not (isinstance(lam, (int, float)) and np.isfinite(lam) and lam >= 0):

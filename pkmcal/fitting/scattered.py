@@ -15,7 +15,7 @@ import numpy as np
 from scipy.interpolate import CloughTocher2DInterpolator
 from scipy.spatial import QhullError, cKDTree
 
-from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, require_field
+from pkmcal.fitting.base import Fitter, check_scheme, stored_points
 
 __all__ = ["CloughTocherFitter"]
 
@@ -31,6 +31,9 @@ def _merge_duplicates(pts: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np
 
 class CloughTocherFitter(Fitter):
     """C1 piecewise-cubic interpolant on the Delaunay triangulation of the points.
+
+    Fitting needs at least 3 distinct points not on one line; coincident points
+    are averaged.
 
     Parameters
     ----------
@@ -90,25 +93,17 @@ class CloughTocherFitter(Fitter):
     def is_fitted(self) -> bool:
         return self._interp is not None
 
-    def __repr__(self) -> str:
-        state = f"fitted, {len(self.points_)} points" if self.is_fitted else "not fitted"
-        return f"CloughTocherFitter(fill={self.fill!r}) [{state}]"
+    def _repr_args(self) -> str:
+        return f"fill={self.fill!r}"
 
-    def fit(self, points, values) -> "CloughTocherFitter":
-        """Triangulate and build the C1 interpolant.
+    def _fitted_summary(self) -> str:
+        return f"fitted, {len(self.points_)} points"
 
-        Parameters
-        ----------
-        points : (N, 2) array_like
-            x-y positions [mm], at least 3 not on one line.
-        values : (N,) array_like
-            Deviation at each point [mm].
+    def _fit_requirements(self) -> tuple[int, str]:
+        return 3, "Clough-Tocher interpolation (a triangle)"
 
-        Returns
-        -------
-        self
-        """
-        pts, vals = check_fit_inputs(points, values, 3, "Clough-Tocher interpolation (a triangle)")
+    def _fit(self, pts: np.ndarray, vals: np.ndarray) -> None:
+        """Triangulate and build the C1 interpolant."""
         n_given = len(pts)
         pts, vals = _merge_duplicates(pts, vals)
         if len(pts) < 3:
@@ -117,7 +112,6 @@ class CloughTocherFitter(Fitter):
         self._build(pts, vals)
         self.result_ = {"n_points": int(n_given), "n_distinct": int(len(pts)),
                         "n_triangles": int(len(self._interp.tri.simplices))}
-        return self
 
     def _build(self, pts: np.ndarray, vals: np.ndarray) -> None:
         try:
@@ -131,37 +125,17 @@ class CloughTocherFitter(Fitter):
         self.points_ = pts
         self.values_ = vals
 
-    def predict(self, points) -> np.ndarray:
-        """Evaluate the interpolant.
-
-        Parameters
-        ----------
-        points : (M, 2) array_like
-            x-y positions [mm].
-
-        Returns
-        -------
-        values : (M,) ndarray
-            Deviation [mm]; outside the convex hull as set by ``fill``; NaN for
-            non-finite coordinates.
-        """
-        self._check_fitted()
-        pts = as_points(points)
-        out = np.full(len(pts), np.nan)
-        ok = np.isfinite(pts).all(axis=1)
-        if not ok.any():
-            return out
-        p = pts[ok]
-        v = self._interp(p)
+    def _evaluate(self, pts: np.ndarray) -> np.ndarray:
+        """The interpolant; outside the convex hull as set by ``fill``."""
+        v = self._interp(pts)
         outside = np.isnan(v)
         if outside.any() and self.fill != "nan":
             if self.fill == "nearest":
-                _, idx = self._tree.query(p[outside])
+                _, idx = self._tree.query(pts[outside])
                 v[outside] = self.values_[idx]
             else:
                 v[outside] = self.fill
-        out[ok] = v
-        return out
+        return v
 
     def to_dict(self) -> dict:
         d = {"scheme": self.name, "fill": self.fill, "tol": self.tol, "maxiter": self.maxiter,
@@ -174,22 +148,11 @@ class CloughTocherFitter(Fitter):
 
     @classmethod
     def from_dict(cls, d: dict) -> "CloughTocherFitter":
-        where = "Clough-Tocher fitter"
-        scheme = require_field(d, "scheme", where)
-        if scheme != cls.name:
-            raise ValueError(f"{where}: expected scheme {cls.name!r}, got {scheme!r}")
+        where = check_scheme(d, cls.name, "Clough-Tocher fitter")
         f = cls(fill=d.get("fill", "nearest"), tol=d.get("tol", 1e-6), maxiter=d.get("maxiter", 400))
         if d.get("points") is None:
             return f
-        try:
-            pts = np.asarray(d["points"], dtype=float)
-            vals = np.asarray(require_field(d, "values", where), dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{where}: fields 'points' and 'values' must be numeric arrays: {exc}") from None
-        if pts.ndim != 2 or pts.shape[1] != 2 or vals.shape != (len(pts),):
-            raise ValueError(f"{where}: 'points' must be (n, 2) and 'values' (n,), got {pts.shape} and {vals.shape}")
-        if not (np.isfinite(pts).all() and np.isfinite(vals).all()):
-            raise ValueError(f"{where}: 'points' and 'values' must be finite")
+        pts, vals = stored_points(d, where)
         f._build(pts, vals)
         f.result_ = dict(d.get("result") or {})
         return f

@@ -13,7 +13,7 @@ import numpy as np
 from pkmcal.compensation import Compensation, Region
 from pkmcal.errormap import ErrorMap, default_setup, deviation_stats, z_error_map
 from pkmcal.fitting import Fitter, make_fitter
-from pkmcal.fitting.grid import _GridFitter
+from pkmcal.fitting.grid import GridFitter
 from pkmcal.workflow.procedures import ZScanSettings, run_z_scan, session_grid
 from pkmcal.session import Session
 from pkmcal.workspace import CircularGrid
@@ -143,7 +143,7 @@ def fit_xy(emap_x: ErrorMap, emap_y: ErrorMap, scheme: str = "cubic", *, iterati
     kx = _scheme_kwargs(scheme, "x", emap_x, kwargs)
     ky = _scheme_kwargs(scheme, "y", emap_y, kwargs)
     probe = make_fitter(scheme, **kx)
-    if not isinstance(probe, _GridFitter):
+    if not isinstance(probe, GridFitter):
         fx = probe.fit(phys, dev[:, 0])
         fy = make_fitter(scheme, **ky).fit(phys, dev[:, 1])
         return fx, fy
