@@ -1,9 +1,11 @@
 """Tests of pkmcal.common.checks: the value back as a float, or a message naming the place, field and value."""
 
+import re
+
 import numpy as np
 import pytest
 
-from pkmcal.common.checks import non_negative, positive
+from pkmcal.common.checks import finite, non_negative, positive, whole
 from pkmcal.drivers.controller import GcodeController
 from pkmcal.drivers.safety import Envelope, check_compensation
 from pkmcal.vision.engraved import ScanError, detect_marks
@@ -42,6 +44,73 @@ def test_the_error_class_is_the_callers():
 
     with pytest.raises(FieldError, match="dpi must be a positive number"):
         positive(-300, "dpi", error=FieldError)
+
+
+def test_strict_takes_only_a_real_number_as_it_is():
+    assert positive(np.float32(0.5), "travel", strict=True) == 0.5
+    assert positive(3, "travel", strict=True) == 3.0
+    for bad in (True, np.bool_(True), "2.5", None, b"1"):
+        with pytest.raises(ValueError, match=rf"^travel must be a positive number, got {re.escape(repr(bad))}$"):
+            positive(bad, "travel", strict=True)
+    with pytest.raises(ValueError, match=r"^field 'z' must be a finite number, got '1'$"):
+        finite("1", "field 'z'", strict=True)
+
+
+def test_maximum_is_inclusive_and_named():
+    assert positive(1, "darkness", maximum=1) == 1.0
+    assert non_negative(0, "value", maximum=1) == 0.0
+    with pytest.raises(ValueError, match=r"^darkness must be a positive number <= 1, got 1.5$"):
+        positive(1.5, "darkness", maximum=1)
+    with pytest.raises(ValueError, match=r"^value must be a non-negative number <= 1, got 2$"):
+        non_negative(2, "value", maximum=1)
+
+
+@pytest.mark.parametrize("value, expected", [(-3, -3.0), ("0.25", 0.25), (np.float64(1e9), 1e9)])
+def test_finite_returns_the_float(value, expected):
+    out = finite(value, "z_min")
+    assert out == expected and type(out) is float
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf, "low", None])
+def test_finite_refuses_what_is_not_a_finite_number(value):
+    with pytest.raises(ValueError, match=rf"^z_min must be a finite number \[mm\], got {re.escape(repr(value))}$"):
+        finite(value, "z_min", unit="mm")
+
+
+def test_finite_bounds():
+    assert finite(0.002, "tolerance", minimum=0.002) == 0.002
+    with pytest.raises(ValueError, match=r"^tolerance must be a finite number >= 0.002 \[mm\] \(twice the "
+                                         r"output resolution\), got 0.001$"):
+        finite(0.001, "tolerance", unit="mm", hint="twice the output resolution", minimum=0.002)
+    with pytest.raises(ValueError, match=r"^x must be a finite number from -1 to 1, got 1.5$"):
+        finite(1.5, "x", minimum=-1, maximum=1)
+    with pytest.raises(ValueError, match=r"^x must be a finite number <= 0.5, got 1$"):
+        finite(1, "x", maximum=0.5)
+
+
+@pytest.mark.parametrize("value, expected", [(6, 6), (6.0, 6), (np.int64(7), 7), (np.float32(2.0), 2), (0, 0)])
+def test_whole_returns_the_int(value, expected):
+    out = whole(value, "cycles")
+    assert out == expected and type(out) is int
+
+
+@pytest.mark.parametrize("value", [2.5, True, False, np.bool_(True), "6", None, np.nan, np.inf, [1]])
+def test_whole_refuses_what_is_not_a_whole_number(value):
+    with pytest.raises(ValueError, match=rf"^cycles must be a whole number, got {re.escape(repr(value))}$"):
+        whole(value, "cycles")
+
+
+def test_whole_bounds_and_strict():
+    assert whole(2, "decimals", minimum=2, maximum=8) == 2 and whole(8, "decimals", minimum=2, maximum=8) == 8
+    with pytest.raises(ValueError, match=r"^decimals must be a whole number from 2 to 8, got 9$"):
+        whole(9, "decimals", minimum=2, maximum=8)
+    with pytest.raises(ValueError, match=r"^camera width must be a whole number >= 16 \[px\], got 8$"):
+        whole(8, "camera width", unit="px", minimum=16)
+    with pytest.raises(ValueError, match=r"^n must be a whole number <= 3, got 4$"):
+        whole(4, "n", maximum=3)
+    assert whole(np.int32(64), "field 'width'", strict=True) == 64
+    with pytest.raises(ValueError, match=r"^f.toml: field 'width' must be a whole number, got 64.0$"):
+        whole(64.0, "field 'width'", "f.toml", strict=True)
 
 
 def test_the_users_raise_through_it():
