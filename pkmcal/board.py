@@ -46,13 +46,13 @@ import math
 import os
 import pathlib
 from dataclasses import dataclass
-from numbers import Real
 
 import matplotlib as mpl
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 
 from pkmcal.common.atomic import atomic_open
+from pkmcal.common.checks import non_negative, positive
 
 __all__ = [
     "PAPER_SIZES",
@@ -200,15 +200,6 @@ class BoardLayout:
                 for j in range(self.ny) for i in range(self.nx) if (i + j) % 2 == 1]
 
 
-def _positive(value, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real):
-        raise ValueError(f"{name} must be a number of millimetres, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name} must be positive and finite, got {value!r}")
-    return v
-
-
 def _paper(paper) -> str:
     key = str(paper).strip().upper()
     if key not in PAPER_SIZES:
@@ -254,12 +245,9 @@ def board_layout(square: float, paper: str = "A4", landscape: bool = False,
         ``MIN_SQUARES`` squares fit along an axis (the message names the
         largest square that fits).
     """
-    s = _positive(square, "square side")
+    s = positive(square, "square side", unit="mm", strict=True)
     key = _paper(paper)
-    if isinstance(margin, bool) or not isinstance(margin, Real) or not math.isfinite(float(margin)) \
-            or float(margin) < 0.0:
-        raise ValueError(f"margin must be a finite number of millimetres >= 0, got {margin!r}")
-    m = float(margin)
+    m = non_negative(margin, "margin", unit="mm", hint="the empty border on every side", strict=True)
     w, h = PAPER_SIZES[key]
     if landscape:
         w, h = h, w
@@ -476,10 +464,11 @@ def scale_correction(measured_x: float, measured_y: float,
         misread ruler (or a page printed at the wrong size) than a printer
         error, so it is refused instead of silently used.
     """
-    n = _positive(nominal, "nominal ruler length")
+    n = positive(nominal, "nominal ruler length", unit="mm", strict=True)
     scales = []
     for axis, value in (("x", measured_x), ("y", measured_y)):
-        v = _positive(value, f"measured {axis} ruler length")
+        v = positive(value, f"measured {axis} ruler length", unit="mm", strict=True,
+                     hint=f"measure the printed ruler from its 0 to its {_fmt(n)} tick")
         sc = v / n
         lo, hi = SCALE_RANGE
         if not (lo <= sc <= hi):
@@ -511,7 +500,7 @@ def scale_report(measured_x: float, measured_y: float, square: float | None = No
         lines.append(f"{axis}: measured {float(value):.2f} mm / {_fmt(n)} mm nominal -> "
                      f"scale {sc:.4f} ({how})")
     if square is not None:
-        s = _positive(square, "square side")
+        s = positive(square, "square side", unit="mm", strict=True)
         lines.append(f"true square side: x {s * sx:.4f} mm, y {s * sy:.4f} mm "
                      f"(nominal {_fmt(s)} mm)")
     lines.append(f"print_scale = ({sx:.4f}, {sy:.4f})  # printed / nominal, per axis")

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.checks import positive
 from pkmcal.fitting import Fitter, fitter_from_dict
 
 __all__ = ["Region", "OutsideRegionError", "CompensationFileError", "Compensation",
@@ -58,10 +59,9 @@ class Region:
         c = np.asarray(self.center, dtype=float)
         if c.shape != (2,) or not np.isfinite(c).all():
             raise ValueError(f"region center must be two finite numbers (x, y) [mm], got {self.center!r}")
-        if not (np.isfinite(self.radius) and self.radius > 0):
-            raise ValueError(f"region radius must be a positive number [mm], got {self.radius!r}")
+        radius = positive(self.radius, "region radius", unit="mm")
         object.__setattr__(self, "center", (float(c[0]), float(c[1])))
-        object.__setattr__(self, "radius", float(self.radius))
+        object.__setattr__(self, "radius", radius)
 
     def contains(self, points_xy, tol: float = 1e-9) -> np.ndarray:
         """Whether points lie in the circle.

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from pkmcal.common.checks import positive
+
 __all__ = [
     "DeltaGeometry",
     "UnreachableError",
@@ -91,17 +93,15 @@ class DeltaGeometry:
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False, hash=False)
 
     def __post_init__(self):
-        if not (np.isfinite(self.tower_radius) and self.tower_radius > 0):
-            raise ValueError(f"DeltaGeometry.tower_radius must be a positive number [mm], got {self.tower_radius!r}")
+        tower_radius = positive(self.tower_radius, "DeltaGeometry.tower_radius", unit="mm")
         for f in fields(self):
             if f.name in ("tower_radius", "_cache"):
                 continue
             object.__setattr__(self, f.name, _triple(getattr(self, f.name), f.name))
-        if min(self.rod_length) <= 0:
-            raise ValueError(f"DeltaGeometry.rod_length must be positive [mm], got {self.rod_length}")
-        if min(self.carriage_scale) <= 0:
-            raise ValueError(f"DeltaGeometry.carriage_scale must be positive, got {self.carriage_scale}")
-        object.__setattr__(self, "tower_radius", float(self.tower_radius))
+        for tower, length, scale in zip("ABC", self.rod_length, self.carriage_scale):
+            positive(length, f"DeltaGeometry.rod_length of tower {tower}", unit="mm")
+            positive(scale, f"DeltaGeometry.carriage_scale of tower {tower}", hint="1 = nominal steps per mm")
+        object.__setattr__(self, "tower_radius", tower_radius)
 
     # Derived arrays are cached: the simulator calls h and g once per move.
     def _arrays(self):

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pkmcal.common.checks import positive, whole
+
 __all__ = ["CircularGrid", "PAPER_RADIUS", "zigzag_order", "cycle_plan", "z_touch_moves"]
 
 PAPER_RADIUS = 127.49
@@ -46,10 +48,8 @@ class CircularGrid:
     center: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self):
-        if not (np.isfinite(self.radius) and self.radius > 0):
-            raise ValueError(f"grid radius must be a positive number [mm], got {self.radius!r}")
-        if not (np.isfinite(self.spacing) and self.spacing > 0):
-            raise ValueError(f"grid spacing must be a positive number [mm], got {self.spacing!r}")
+        positive(self.radius, "grid radius", unit="mm")
+        positive(self.spacing, "grid spacing", unit="mm")
         if self.spacing > self.radius:
             raise ValueError(f"grid spacing {self.spacing} mm is larger than the radius {self.radius} mm: "
                              "the grid would hold a single point; choose a smaller spacing")
@@ -116,8 +116,7 @@ def cycle_plan(grid: CircularGrid, cycles: int, directions: str = "alternate") -
         "alternate": forward, reverse, forward, ...; "blocks": the first half
         forward and the second half reverse (the paper's 3 + 3); "forward": all forward.
     """
-    if int(cycles) != cycles or cycles < 1:
-        raise ValueError(f"cycles must be a whole number >= 1, got {cycles!r}")
+    whole(cycles, "cycles", minimum=1)
     base = zigzag_order(grid)
     plan = []
     for c in range(int(cycles)):

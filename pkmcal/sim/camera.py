@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pkmcal.common.checks import non_negative, positive, whole
 from pkmcal.vision.intrinsics import UNDISTORT_CRITERIA, Intrinsics
 
 __all__ = ["BoardSpec", "CameraSpec", "LightSpec", "CameraPose", "Raster", "raster_for", "render_scene",
@@ -125,16 +126,15 @@ class BoardSpec:
     background: float = 0.3
 
     def __post_init__(self):
-        if not (math.isfinite(self.square) and self.square > 0):
-            raise ValueError(f"board square must be a positive side length [mm], got {self.square!r}")
+        positive(self.square, "board square", unit="mm", hint="the side of a square")
         sq = tuple(int(n) for n in self.squares)
         if len(sq) != 2 or min(sq) < 2:
             raise ValueError(f"board squares must be 2 counts of at least 2, got {self.squares!r}")
         object.__setattr__(self, "squares", sq)
         object.__setattr__(self, "origin", _pair(self.origin, "board origin"))
         ps = _pair(self.print_scale, "board print_scale")
-        if min(ps) <= 0:
-            raise ValueError(f"board print_scale must be positive, got {self.print_scale!r}")
+        for axis, s in zip("uv", ps):
+            positive(s, f"board print_scale along {axis}", hint="printed / nominal size")
         object.__setattr__(self, "print_scale", ps)
         refl = _pair(self.reflectance, "board reflectance")
         if not all(0.0 <= r <= 1.0 for r in (*refl, self.background)):
@@ -253,23 +253,19 @@ class CameraSpec:
 
     def __post_init__(self):
         for name in ("width", "height"):
-            v = getattr(self, name)
-            if int(v) != v or v < 16:
-                raise ValueError(f"camera {name} must be a whole number of pixels >= 16, got {v!r}")
-            object.__setattr__(self, name, int(v))
+            object.__setattr__(self, name, whole(getattr(self, name), f"camera {name}", unit="px", minimum=16))
         for name in ("fx", "fy"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"camera {name} must be positive [px], got {getattr(self, name)!r}")
+            positive(getattr(self, name), f"camera {name}", unit="px")
         d = tuple(float(x) for x in self.dist)
         if len(d) != 5 or not all(map(math.isfinite, d)):
             raise ValueError(f"camera dist must be 5 numbers (k1, k2, p1, p2, k3), got {self.dist!r}")
         object.__setattr__(self, "dist", d)
         object.__setattr__(self, "mount_offset", _triple(self.mount_offset, "camera mount_offset"))
         object.__setattr__(self, "mount_rotation", _triple(self.mount_rotation, "camera mount_rotation"))
-        for name in ("jitter_shift", "jitter_tilt", "noise", "blur", "gain", "black_level", "frame_time"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"camera {name} must be a non-negative number, got {v!r}")
+        for name, unit in (("jitter_shift", "mm"), ("jitter_tilt", "deg"), ("noise", "grey levels"), ("blur", "px"),
+                           ("gain", "grey levels per unit radiance"), ("black_level", "grey levels"),
+                           ("frame_time", "s")):
+            non_negative(getattr(self, name), f"camera {name}", unit=unit)
 
     @property
     def K(self) -> np.ndarray:
@@ -331,13 +327,10 @@ class LightSpec:
 
     def __post_init__(self):
         for name in ("led", "ambient", "laser_power"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"light {name} must be a non-negative number, got {v!r}")
+            non_negative(getattr(self, name), f"light {name}", hint="relative to the full LED light")
         if not 0 <= self.led_falloff < 1:
             raise ValueError(f"led_falloff must lie in [0, 1), got {self.led_falloff!r}")
-        if not (math.isfinite(self.laser_sigma) and self.laser_sigma > 0):
-            raise ValueError(f"laser_sigma must be positive [mm], got {self.laser_sigma!r}")
+        positive(self.laser_sigma, "laser_sigma", unit="mm", hint="the spot's Gaussian radius on the table")
         object.__setattr__(self, "laser_offset", _pair(self.laser_offset, "laser_offset"))
 
 
@@ -628,8 +621,7 @@ def calibration_view_poses(camera: CameraSpec, n_views: int, pattern_size, squar
     board : BoardSpec
     """
     cols, rows = (int(n) for n in pattern_size)
-    if n_views < 1:
-        raise ValueError(f"n_views must be at least 1, got {n_views!r}")
+    n_views = whole(n_views, "n_views", minimum=1)
     board = BoardSpec(square=square, squares=(cols + 1, rows + 1), origin=(0.0, 0.0), rotation=0.0,
                       margin=square, background=0.3)
     lu, lv = board.size

@@ -25,6 +25,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pkmcal.common.checks import positive
+
 __all__ = ["SheetSpec", "BurnSpec", "MarkSet", "burn_marks", "mark_darkness", "reference_marks"]
 
 N_HARMONICS = 4          # outline harmonics k = 2 .. 5
@@ -69,8 +71,8 @@ class SheetSpec:
             raise ValueError(f"sheet size must be two positive lengths [mm], got {self.size!r}")
         object.__setattr__(self, "size", size)
         object.__setattr__(self, "offset", tuple(float(v) for v in self.offset))
-        if not 0 < self.reflectance <= 1:
-            raise ValueError(f"sheet reflectance must be in (0, 1], got {self.reflectance!r}")
+        positive(self.reflectance, "sheet reflectance", maximum=1,
+                 hint="paper white as a fraction of the scanner's white reference")
 
     def sheet_from_machine(self, xy) -> np.ndarray:
         """(N, 2) machine x-y [mm] -> (N, 2) sheet coordinates [mm]."""
@@ -124,13 +126,11 @@ class BurnSpec:
     speckle: float = 0.06
 
     def __post_init__(self):
-        if not self.diameter > 0:
-            raise ValueError(f"burn diameter must be > 0 mm, got {self.diameter!r}")
+        positive(self.diameter, "burn diameter", unit="mm", hint="at the reference dose, in focus")
         if not self.dose_ratio > 1:
             raise ValueError(f"burn dose_ratio must be > 1 (the reference dose must char the paper), "
                              f"got {self.dose_ratio!r}")
-        if not 0 < self.darkness <= 1:
-            raise ValueError(f"burn darkness must be in (0, 1], got {self.darkness!r}")
+        positive(self.darkness, "burn darkness", maximum=1, hint="the reflectance lost where fully charred")
 
     @property
     def waist(self) -> float:

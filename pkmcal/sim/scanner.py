@@ -24,6 +24,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from pkmcal.common.checks import positive
 from pkmcal.sim.engrave import MarkSet, SheetSpec, mark_darkness, reference_marks
 
 __all__ = ["ScannerSpec", "ScanTruth", "scan_sheet", "reference_target", "scan_reference", "DUST_NONE"]
@@ -87,8 +88,7 @@ class ScannerSpec:
     rotation_jitter: float = 0.15
 
     def __post_init__(self):
-        if not (np.isfinite(self.dpi) and self.dpi > 0):
-            raise ValueError(f"scanner dpi must be a positive number, got {self.dpi!r}")
+        positive(self.dpi, "scanner dpi", hint="dots per inch, e.g. 1200")
         object.__setattr__(self, "area", tuple(float(v) for v in self.area))
         object.__setattr__(self, "scale", tuple(float(v) for v in self.scale))
         object.__setattr__(self, "placement", tuple(float(v) for v in self.placement))

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from pkmcal.common.checks import finite, non_negative, positive, whole
 from pkmcal.common.tomlfile import read_toml
 from pkmcal.kinematics import DeltaGeometry, UnreachableError
 from pkmcal.sim.errors import Bump, ErrorField, Wave
@@ -202,6 +203,10 @@ SCHEMA: dict[str, Any] = {
 }
 
 
+# the checker of each number kind; strict: TOML gives a string or a bool for a typo, never a number
+_NUMBER_CHECKS = {NUM: finite, POS: positive, NONNEG: non_negative, INT: whole}
+
+
 def _is_num(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -229,16 +234,8 @@ def _check(value, kind, where: str, source: str):
     if kind == STR:
         if not isinstance(value, str):
             fail(f"must be a string, got {value!r}")
-    elif kind == INT:
-        if not isinstance(value, int) or isinstance(value, bool):
-            fail(f"must be a whole number, got {value!r}")
-    elif kind in (NUM, POS, NONNEG):
-        if not _is_num(value):
-            fail(f"must be a number, got {value!r}")
-        if kind == POS and value <= 0:
-            fail(f"must be positive, got {value!r}")
-        if kind == NONNEG and value < 0:
-            fail(f"must not be negative, got {value!r}")
+    elif kind in _NUMBER_CHECKS:
+        _NUMBER_CHECKS[kind](value, f"field '{where}'", source, strict=True, error=MachineSpecError)
     elif kind == TRIPLE:
         ok = _is_num(value) or (isinstance(value, list) and len(value) == 3 and all(map(_is_num, value)))
         if not ok:
@@ -308,8 +305,8 @@ def machine_spec_from_dict(data: dict, source: str = "<dict>") -> MachineSpec:
     if spec.z_min >= spec.z_max:
         raise MachineSpecError(f"{source}: field 'workspace.z_min' ({spec.z_min}) must be below "
                                f"'workspace.z_max' ({spec.z_max})")
-    if min(spec.backlash) < 0:
-        raise MachineSpecError(f"{source}: field 'backlash.carriages' must not be negative, got {spec.backlash}")
+    for tower, b in zip("ABC", spec.backlash):
+        non_negative(b, f"field 'backlash.carriages' of tower {tower}", source, unit="mm", error=MachineSpecError)
     if not 0 < spec.indicator.preload < spec.indicator.travel:
         raise MachineSpecError(f"{source}: field 'indicator.preload' ({spec.indicator.preload} mm) must lie "
                                f"within the indicator travel (0, {spec.indicator.travel}) mm")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pkmcal.common.checks import non_negative
 from pkmcal.kinematics import UnreachableError
 from pkmcal.sim.spec import MachineSpec, load_machine_spec
 
@@ -100,9 +101,7 @@ class SimWorld:
 
     def wait(self, seconds: float) -> None:
         """Let ``seconds`` pass with the machine standing still (a dwell)."""
-        if not (np.isfinite(seconds) and seconds >= 0):
-            raise ValueError(f"a dwell must last a finite, non-negative number of seconds, got {seconds!r}")
-        self.time += float(seconds)
+        self.time += non_negative(seconds, "seconds", "SimWorld.wait", unit="s", hint="the dwell's duration")
 
     def set_output(self, name: str, value: float) -> None:
         """Switch an output; the laser output's switch-on and -off are recorded in :attr:`burns`.
