@@ -46,6 +46,7 @@ from matplotlib.patches import Circle
 from matplotlib.tri import Triangulation
 
 from pkmcal.common.atomic import atomic_open
+from pkmcal.common.checks import finite, positive
 
 __all__ = [
     "PUBLICATION_RC",
@@ -337,8 +338,7 @@ def _triangulate(xy: np.ndarray, *, max_edge: float | None = None, what: str = "
     if tri.triangles.shape[0] == 0:
         raise ValueError(f"cannot triangulate the {n} points with finite {what}: they are collinear")
     if max_edge is not None:
-        if not (np.isfinite(max_edge) and max_edge > 0):
-            raise ValueError(f"max_edge must be a positive length [mm], got {max_edge!r}")
+        positive(max_edge, "max_edge", unit="mm", hint="the longest triangle edge drawn")
         t = tri.triangles
         p = xy[t]  # (T, 3, 2)
         edges = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).max(axis=1)
@@ -354,9 +354,7 @@ def _symmetric_limit(values: np.ndarray, vmax: float | None) -> float:
     if vmax is None:
         vmax = float(np.max(np.abs(values))) if values.size else 0.0
     else:
-        vmax = abs(float(vmax))
-    if not np.isfinite(vmax):
-        raise ValueError(f"vmax must be finite, got {vmax!r}")
+        vmax = abs(finite(vmax, "vmax", hint="the colour limit"))
     return vmax if vmax > 0 else 1e-3
 
 
@@ -369,9 +367,7 @@ def _workspace_circle(xy: np.ndarray, center: Any, radius: float | None) -> tupl
     if radius is None:
         r = float(np.max(np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1])))
     else:
-        r = float(radius)
-        if not (np.isfinite(r) and r > 0):
-            raise ValueError(f"radius must be a positive length [mm], got {radius!r}")
+        r = positive(radius, "radius", unit="mm", hint="of the workspace circle")
     return c, r
 
 

@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.checks import positive, whole
 from pkmcal.compensation import Compensation
 from pkmcal.drivers.sim import open_sim_rig
 from pkmcal.errormap import table2_frame
@@ -118,14 +119,10 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     p = dict(PROTOCOLS[protocol])
     if spacing is not None:
-        if not spacing > 0:
-            raise ValueError(f"--spacing must be a positive number of mm, got {spacing}")
-        p["spacing"] = p["xy_spacing"] = float(spacing)
-        p["verify_spacing"] = p["xy_verify_spacing"] = float(spacing) / 2
+        p["spacing"] = p["xy_spacing"] = positive(spacing, "--spacing", unit="mm", hint="of the calibration grid")
+        p["verify_spacing"] = p["xy_verify_spacing"] = p["spacing"] / 2
     if cycles is not None:
-        if int(cycles) != cycles or cycles < 1:
-            raise ValueError(f"--cycles must be a whole number >= 1, got {cycles}")
-        p["cycles"] = p["xy_cycles"] = int(cycles)
+        p["cycles"] = p["xy_cycles"] = whole(cycles, "--cycles", minimum=1)
     out = Path(out)
     if (out / "sessions").exists() and not resume:
         raise FileExistsError(f"results folder '{out}' already holds a demo run; choose another --out, "

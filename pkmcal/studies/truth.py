@@ -44,6 +44,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
+from pkmcal.common.checks import non_negative, whole
 from pkmcal.drivers.base import CompensatedMachine
 from pkmcal.errormap import ErrorMap
 from pkmcal.sim.oracle import OracleCompensation
@@ -244,8 +245,7 @@ def true_verification(rig, compensation, grid: CircularGrid, *, cycles: int = 1,
         raise ValueError(f"directions must be some of 'x', 'y', 'z', got {list(directions)!r}")
     if xy_datum not in ("rigid", None):
         raise ValueError(f"xy_datum must be 'rigid' or None, got {xy_datum!r}")
-    if isinstance(cycles, bool) or int(cycles) != cycles or cycles < 1:
-        raise ValueError(f"cycles must be a whole number >= 1, got {cycles!r}")
+    whole(cycles, "cycles", minimum=1)
     rig.check_grid(grid)
     meta = {"kind": "true-verification", "grid": grid.to_dict(), "source": "truth", "cycles": int(cycles),
             "compensation": getattr(compensation, "name", None) if not isinstance(compensation, str) else compensation}
@@ -342,8 +342,7 @@ def direct_xy_maps(rig, grid: CircularGrid, *, cycles: int = 6, directions: str 
     cam = rig.camera
     if cam is None or not hasattr(cam, "true_spot_board"):
         raise ValueError("direct_xy_maps needs the simulated camera of the rig (its board and laser)")
-    if not (np.isfinite(sigma) and sigma >= 0):
-        raise ValueError(f"sigma must be a non-negative number of mm, got {sigma!r}")
+    non_negative(sigma, "sigma", unit="mm", hint="the localisation noise per axis")
     rng = rng if rng is not None else np.random.default_rng(world.spec.seed + 7)
     board = cam.board
     sq = float(board.square)

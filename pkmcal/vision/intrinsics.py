@@ -15,7 +15,6 @@ distortion ``(k1, k2, p1, p2, k3)`` (dimensionless, on normalised coordinates).
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pkmcal.common.checks import non_negative, whole
 from pkmcal.common.images import gray8
 
 __all__ = ["Intrinsics", "IntrinsicsError", "calibrate_camera", "find_chessboard",
@@ -76,9 +76,8 @@ class Intrinsics:
         self.dist = np.array(self.dist, dtype=float).ravel()
         if self.dist.size not in _DIST_LENGTHS:
             raise ValueError(f"dist must have 4, 5, 8, 12 or 14 coefficients, got {self.dist.size}")
-        self.width, self.height = int(self.width), int(self.height)
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"image size must be positive, got {self.width} x {self.height} px")
+        self.width = whole(self.width, "Intrinsics width", unit="px", minimum=1, hint="of the images")
+        self.height = whole(self.height, "Intrinsics height", unit="px", minimum=1, hint="of the images")
         if not (np.all(np.isfinite(self.K)) and self.K[0, 0] > 0 and self.K[1, 1] > 0):
             raise ValueError(f"K must be finite with positive fx, fy, got {self.K.tolist()}")
         self.rms = None if self.rms is None else float(self.rms)
@@ -192,13 +191,11 @@ class Intrinsics:
         if dist.size not in _DIST_LENGTHS or not np.all(np.isfinite(dist)):
             fail("dist", f"must hold 4, 5, 8, 12 or 14 finite numbers, got {data['dist']!r}")
         for name in ("width", "height"):
-            v = data[name]
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                fail(name, f"must be a positive whole number of pixels, got {v!r}")
+            whole(data[name], f"field '{name}'", source, unit="px", minimum=1, strict=True, error=IntrinsicsError)
         rms = data.get("rms")
-        if rms is not None and not (isinstance(rms, (int, float)) and not isinstance(rms, bool)
-                                    and math.isfinite(rms) and rms >= 0):
-            fail("rms", f"must be a non-negative number or null, got {rms!r}")
+        if rms is not None:
+            non_negative(rms, "field 'rms'", source, unit="px", hint="the reprojection error, or null", strict=True,
+                         error=IntrinsicsError)
         try:
             per_view = tuple(float(e) for e in data.get("per_view_errors", []))
             views = tuple(int(v) for v in data.get("views", []))

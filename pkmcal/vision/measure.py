@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from pkmcal.common.checks import positive
 from pkmcal.vision.corners import Corners, DetectionFailure, as_gray, detect_corners_opencv, detect_corners_paper
 from pkmcal.vision.spot import Spot, locate_spot_threshold, locate_spot_weighted
 
@@ -260,8 +261,7 @@ def measure_point(laser_image, led_image, *, intrinsics=None, square: float = 10
         raise DetectionFailure("wrong_size", f"the images are {led.shape[1]} x {led.shape[0]} px but the "
                                f"intrinsics hold for {intrinsics.width} x {intrinsics.height}; recalibrate or "
                                "set the camera resolution back")
-    if not (np.isfinite(square) and square > 0):
-        raise ValueError(f"square must be a positive side length [mm], got {square!r}")
+    positive(square, "square", unit="mm", hint="the board's square side")
     if detector not in ("opencv", "paper"):
         raise ValueError(f"detector must be 'opencv' or 'paper', got {detector!r}")
     if locator not in ("weighted", "threshold"):

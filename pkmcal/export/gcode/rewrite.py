@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pkmcal.common.atomic import atomic_open
+from pkmcal.common.checks import finite, whole
 from pkmcal.compensation import Compensation
 from pkmcal.export.gcode.interpreter import (KIND_MOVE, KIND_PASS, KIND_SET_POSITION, GcodeError, GcodeState,
                                              ParsedLine, arc_pieces, count_decimals, split_terminator)
@@ -250,18 +251,12 @@ class _Compensator:
         if not callable(getattr(compensation, "command_from_physical", None)):
             raise TypeError("compensation must have a command_from_physical(targets, extrapolate=...) method "
                             f"(e.g. a pkmcal.compensation.Compensation), got {type(compensation).__name__}")
-        if isinstance(decimals, bool) or int(decimals) != decimals or not 2 <= decimals <= 8:
-            raise ValueError(f"decimals must be a whole number from 2 to 8, got {decimals!r}")
-        try:
-            tol = float(tolerance)
-        except (TypeError, ValueError):
-            raise ValueError(f"tolerance must be a number [mm], got {tolerance!r}") from None
-        resolution = 10.0 ** -int(decimals)
-        if not (math.isfinite(tol) and tol >= 2 * resolution):
-            raise ValueError(f"tolerance must be a finite number >= {2 * resolution:g} mm (twice the output "
-                             f"resolution with {decimals} decimals), got {tolerance!r}")
-        if int(chunk_lines) < 1 or int(max_segments) < 1:
-            raise ValueError("chunk_lines and max_segments must be >= 1")
+        dec = whole(decimals, "decimals", minimum=2, maximum=8, hint="of the written coordinates")
+        resolution = 10.0 ** -dec
+        tol = finite(tolerance, "tolerance", unit="mm", minimum=2 * resolution,
+                     hint=f"twice the output resolution with {dec} decimals")
+        self.chunk_lines = whole(chunk_lines, "chunk_lines", minimum=1, hint="lines compensated together")
+        self.max_segments = whole(max_segments, "max_segments", minimum=1, hint="the most segments of a move")
         self.comp = compensation
         self.tol = tol
         self.extrapolate = bool(extrapolate)
@@ -271,10 +266,8 @@ class _Compensator:
         self.header = header
         self.map_label = map_label if map_label is not None else _describe_compensation(compensation)
         self.arcs = arcs
-        self.chunk_lines = int(chunk_lines)
-        self.dec = int(decimals)
+        self.dec = dec
         self.scale = 10.0 ** self.dec
-        self.max_segments = int(max_segments)
         # The chords are checked against a tighter target than the tolerance:
         # the written coordinates are rounded (up to sqrt(3)/2 units of the
         # last decimal), and the physical path is the command path through
