@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 from serial.tools import list_ports
 
+from pkmcal.common.checks import whole
 from pkmcal.drivers.base import DeviceError
 
 __all__ = ["OpenCVCamera", "Picamera2Camera", "list_cameras", "list_serial_ports", "MANUAL_EXPOSURE",
@@ -105,9 +106,8 @@ class OpenCVCamera:
                  manual_exposure: float | None = None, flush: int = 4, tolerance: float = 0.5, capture=None):
         self.source = index_or_path
         self.backend = backend_id(backend)
-        self.flush = int(flush)
-        if self.flush < 0:
-            raise ValueError(f"camera {index_or_path!r}: 'flush' must be >= 0, got {flush!r}")
+        self.flush = whole(flush, "'flush'", f"camera {index_or_path!r}", minimum=0,
+                           hint="stale frames dropped before a grab")
         bad = [a for a in auto_off if a not in AUTO]
         if bad:
             raise ValueError(f"camera {index_or_path!r}: unknown automatic(s) {bad} in auto_off; use any of {AUTO}")

@@ -44,7 +44,7 @@ from functools import reduce
 import numpy as np
 import serial
 
-from pkmcal.common.checks import non_negative, positive
+from pkmcal.common.checks import non_negative, positive, whole
 from pkmcal.drivers.base import DeviceError
 from pkmcal.drivers.safety import Envelope
 
@@ -271,9 +271,7 @@ def parse_outputs(dialect, outputs: dict | None) -> dict[str, OutputSpec]:
             except (TypeError, ValueError):
                 raise ValueError(f"{where}: expected a Marlin pin number (M42 P<pin>), e.g. {name} = 4, or "
                                  f"'M3' for laser power by M3/M5; got {spec!r}") from None
-            if pin_n < 0:
-                raise ValueError(f"{where}: pin number must not be negative, got {pin_n}")
-            specs[name] = OutputSpec(name, "pin", pin=pin_n)
+            specs[name] = OutputSpec(name, "pin", pin=whole(pin_n, "pin number", where, minimum=0))
         elif d.pin_output == "m42_1":
             if isinstance(spec, dict) and "port" in spec:
                 try:
@@ -387,9 +385,7 @@ class GcodeMachine:
         self.timeout = positive(timeout, "timeout", unit="s")
         self.move_timeout = positive(move_timeout, "move_timeout", unit="s")
         self.feed = positive(feed, "feed", unit="mm/s")
-        self.decimals = int(decimals)
-        if not 0 <= self.decimals <= 6:
-            raise ValueError(f"decimals must be between 0 and 6, got {decimals!r}")
+        self.decimals = whole(decimals, "decimals", minimum=0, maximum=6, hint="of the coordinates sent")
         self.settle = non_negative(settle, "settle", unit="s", hint="a dwell after each stop")
         self.outputs = parse_outputs(self.dialect, outputs)
         self.output_values: dict[str, float] = {}
@@ -566,9 +562,7 @@ class GcodeController(GcodeMachine):
         super().__init__(dialect, envelope, timeout, move_timeout, outputs, feed, decimals, settle)
         self.transport = transport
         self.line_numbers = self.dialect.line_numbers if line_numbers is None else bool(line_numbers)
-        self.max_resends = int(max_resends)
-        if self.max_resends < 0:
-            raise ValueError(f"max_resends must be >= 0, got {max_resends!r}")
+        self.max_resends = whole(max_resends, "max_resends", minimum=0)
         self.boot_wait = float(boot_wait)
         self._where = str(getattr(transport, "port", None) or getattr(transport, "name", None) or transport)
         self._who = f"{self.dialect.label} controller on {self._where}"

@@ -36,6 +36,7 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 import serial
 
+from pkmcal.common.checks import positive, whole
 from pkmcal.drivers.base import DeviceError, IndicatorError
 
 __all__ = ["DigimaticIndicator", "EmulatedDigimatic", "DIGIMATIC_FAULTS", "DEFAULT_REPLY_PATTERN",
@@ -143,11 +144,9 @@ class DigimaticIndicator:
             raise ValueError(f"Digimatic indicator: 'unit' must be 'mm' or 'inch', got {unit!r}")
         if sign not in (1, -1) or isinstance(sign, bool):
             raise ValueError(f"Digimatic indicator: 'sign' must be +1 or -1, got {sign!r}")
-        for name, v in (("timeout", timeout), ("travel", travel), ("resolution", resolution)):
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
-                raise ValueError(f"Digimatic indicator: '{name}' must be a positive number, got {v!r}")
-        if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
-            raise ValueError(f"Digimatic indicator: 'retries' must be a whole number >= 0, got {retries!r}")
+        for name, v, u in (("timeout", timeout, "s"), ("travel", travel, "mm"), ("resolution", resolution, "mm")):
+            positive(v, f"'{name}'", "Digimatic indicator", unit=u, strict=True)
+        whole(retries, "'retries'", "Digimatic indicator", minimum=0, strict=True)
         self.transport = transport
         self.request = bytes(request)
         self.reply_pattern = reply_pattern

@@ -59,6 +59,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
+from pkmcal.common.checks import finite, non_negative, positive, whole
 from pkmcal.common.tomlfile import read_toml
 from pkmcal.drivers.base import Camera, DeviceError, Rig
 from pkmcal.drivers.camera import OpenCVCamera, Picamera2Camera, backend_id
@@ -121,6 +122,10 @@ MOONRAKER_FIELDS = {"driver", "url", "api_key", "timeout", "move_timeout", "feed
 SECRET = re.compile(r"(api[_-]?key|token|password|passwd|secret)", re.IGNORECASE)
 
 
+# the checker of each number kind; strict: TOML gives a string or a bool for a typo, never a number
+_NUMBER_CHECKS = {INT: whole, NUM: finite, POS: positive, NONNEG: non_negative}
+
+
 def _is_num(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -130,16 +135,8 @@ def _kind_ok(value, kind) -> bool:
         return any(value == c and type(value) is type(c) for c in kind.choices)
     if kind == STR:
         return isinstance(value, str)
-    if kind == INT:
-        return isinstance(value, int) and not isinstance(value, bool)
     if kind == BOOL:
         return isinstance(value, bool)
-    if kind == NUM:
-        return _is_num(value)
-    if kind == POS:
-        return _is_num(value) and value > 0
-    if kind == NONNEG:
-        return _is_num(value) and value >= 0
     if kind == STRLIST:
         return isinstance(value, list) and all(isinstance(v, str) for v in value)
     if kind == NUMPAIR:
@@ -306,7 +303,10 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
         for key, value in values.items():
             if key not in schema:
                 raise _unknown(src, f"section [{sec}]: unknown field", key, schema)
-            if not _kind_ok(value, schema[key]):
+            if schema[key] in _NUMBER_CHECKS:
+                _NUMBER_CHECKS[schema[key]](value, f"field '{key}'", f"{src}: section [{sec}]", strict=True,
+                                            error=RigFileError)
+            elif not _kind_ok(value, schema[key]):
                 raise RigFileError(f"{src}: section [{sec}]: field '{key}' must be {schema[key]}, got {value!r}")
     rig = data["rig"]
     for key in REQUIRED["rig"]:
@@ -353,10 +353,9 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
         if ("port" in m) == ("url" in m):
             raise RigFileError(f"{src}: section [machine]: give either 'port' (e.g. \"/dev/ttyACM0\") or 'url' "
                                "(e.g. \"socket://host:port\"), " + ("not both" if "port" in m else "one is missing"))
-        if m.get("baudrate", 115200) <= 0:
-            raise RigFileError(f"{src}: section [machine]: field 'baudrate' must be positive, got {m['baudrate']}")
-        if m.get("max_resends", 0) < 0:
-            raise RigFileError(f"{src}: section [machine]: field 'max_resends' must not be negative")
+        for key, least in (("baudrate", 1), ("max_resends", 0)):
+            if key in m:
+                whole(m[key], f"field '{key}'", f"{src}: section [machine]", minimum=least, error=RigFileError)
     for name, value in m.get("outputs", {}).items():
         if not isinstance(value, (str, int, dict)) or isinstance(value, bool):
             raise RigFileError(f"{src}: section [machine.outputs]: field '{name}' must be a string, a whole "
@@ -367,19 +366,18 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
             parse_outputs(dialect, dict(m["outputs"]))
         except ValueError as exc:
             raise RigFileError(f"{src}: section [machine.outputs]: {exc}") from None
-    if not 0 <= m.get("decimals", 3) <= 6:
-        raise RigFileError(f"{src}: section [machine]: field 'decimals' must be between 0 and 6, got "
-                           f"{m['decimals']}")
+    if "decimals" in m:
+        whole(m["decimals"], "field 'decimals'", f"{src}: section [machine]", minimum=0, maximum=6,
+              hint="of the coordinates sent", error=RigFileError)
     env = data["envelope"]
     if not env["z_min"] < env["z_max"]:
         raise RigFileError(f"{src}: section [envelope]: field 'z_min' ({env['z_min']}) must be below 'z_max' "
                            f"({env['z_max']})")
     ind = data.get("indicator")
     if ind is not None:
-        for key in ("baudrate", "retries"):
-            if key in ind and ind[key] < (1 if key == "baudrate" else 0):
-                raise RigFileError(f"{src}: section [indicator]: field '{key}' must be "
-                                   f"{'positive' if key == 'baudrate' else 'zero or more'}, got {ind[key]}")
+        for key, least in (("baudrate", 1), ("retries", 0)):
+            if key in ind:
+                whole(ind[key], f"field '{key}'", f"{src}: section [indicator]", minimum=least, error=RigFileError)
         if "reply_pattern" in ind:
             try:
                 re.compile(ind["reply_pattern"])
@@ -397,10 +395,9 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
             raise RigFileError(f"{src}: section [camera]: give 'index' or 'path', not both")
         if ("width" in cam) != ("height" in cam) or (cam["driver"] == "picamera2" and "width" not in cam):
             raise RigFileError(f"{src}: section [camera]: give both 'width' and 'height' [px]")
-        for key in ("width", "height", "flush", "exposure_us"):
-            if key in cam and cam[key] < (0 if key == "flush" else 1):
-                raise RigFileError(f"{src}: section [camera]: field '{key}' must be "
-                                   f"{'zero or more' if key == 'flush' else 'positive'}, got {cam[key]}")
+        for key, least in (("width", 1), ("height", 1), ("flush", 0), ("exposure_us", 1)):
+            if key in cam:
+                whole(cam[key], f"field '{key}'", f"{src}: section [camera]", minimum=least, error=RigFileError)
         for a in cam.get("auto_off", []):
             if a not in ("exposure", "white_balance", "focus"):
                 raise RigFileError(f"{src}: section [camera]: field 'auto_off': unknown automatic {a!r}; use "

@@ -5,10 +5,16 @@ import re
 import numpy as np
 import pytest
 
+from pkmcal.board import board_layout
 from pkmcal.common.checks import finite, non_negative, positive, whole
 from pkmcal.drivers.controller import GcodeController
+from pkmcal.drivers.digimatic import DigimaticIndicator
 from pkmcal.drivers.safety import Envelope, check_compensation
+from pkmcal.export.gcode import compensate_lines
+from pkmcal.kinematics import DeltaGeometry
+from pkmcal.sim.world import SimWorld
 from pkmcal.vision.engraved import ScanError, detect_marks
+from pkmcal.workspace import CircularGrid
 
 
 @pytest.mark.parametrize("value, expected", [(2.5, 2.5), ("2.5", 2.5), (np.float32(0.5), 0.5), (3, 3.0),
@@ -122,3 +128,28 @@ def test_the_users_raise_through_it():
         Envelope(-1, 0, 10)
     with pytest.raises(ValueError, match=r"timeout must be a positive number \[s\], got 0"):
         GcodeController(None, envelope=Envelope(100, 0, 10), timeout=0, connect=False)
+
+
+class _Identity:
+    def command_from_physical(self, targets, *, extrapolate=False):
+        return np.asarray(targets, dtype=float)
+
+
+def test_more_users_raise_through_it():
+    with pytest.raises(ValueError, match=r"^DeltaGeometry.rod_length of tower B must be a positive number \[mm\], "
+                                         r"got 0.0$"):
+        DeltaGeometry(rod_length=(350.0, 0.0, 350.0))
+    with pytest.raises(ValueError, match=r"^grid spacing must be a positive number \[mm\], got nan$"):
+        CircularGrid(100.0, np.nan)
+    with pytest.raises(ValueError, match=r"^SimWorld.wait: seconds must be a non-negative number \[s\]"):
+        SimWorld().wait(-1.0)
+    with pytest.raises(ValueError, match=r"^chunk_lines must be a whole number >= 1 \(lines compensated together\), "
+                                         r"got 0$"):
+        list(compensate_lines(["G1 X0 Y0 Z10"], _Identity(), chunk_lines=0))
+    with pytest.raises(ValueError, match=r"^decimals must be a whole number from 0 to 6 \(of the coordinates sent\), "
+                                         r"got 7$"):
+        GcodeController(None, envelope=Envelope(100, 0, 10), decimals=7, connect=False)
+    with pytest.raises(ValueError, match=r"^Digimatic indicator: 'travel' must be a positive number \[mm\], got '12.7'$"):
+        DigimaticIndicator(None, travel="12.7")
+    with pytest.raises(ValueError, match=r"^square side must be a positive number \[mm\], got True$"):
+        board_layout(True)

@@ -143,6 +143,15 @@ def test_a_sim_rig_file_with_a_machine_spec_beside_it(tmp_path):
     (('name = "bench"', 'name = "bench"\nseed = 3'), r"\[rig\]: field 'seed' is for backend = \"sim\" only"),
     (('backend = "real"', 'backend = "hardware"'), r"\[rig\]: field 'backend' must be one of 'real', 'sim'"),
     (('name = "bench"', ''), r"section \[rig\]: missing field 'name'"),
+    (('timeout = 2.0', 'timeout = 2.0\nbaudrate = 0'), r"\[machine\]: field 'baudrate' must be a whole number >= 1, got 0"),
+    (('timeout = 2.0', 'timeout = 2.0\nmax_resends = -1'),
+     r"\[machine\]: field 'max_resends' must be a whole number >= 0, got -1"),
+    (('timeout = 2.0', 'timeout = 2.0\ndecimals = 7'),
+     r"\[machine\]: field 'decimals' must be a whole number from 0 to 6 \(of the coordinates sent\), got 7"),
+    (('timeout = 2.0', 'timeout = true'), r"\[machine\]: field 'timeout' must be a positive number, got True"),
+    (('z_min = -1.0', 'z_min = "low"'), r"\[envelope\]: field 'z_min' must be a finite number, got 'low'"),
+    (('timeout = 0.5', 'timeout = 0.5\nretries = -2'), r"\[indicator\]: field 'retries' must be a whole number >= 0"),
+    (('height = 48', 'height = 0'), r"\[camera\]: field 'height' must be a whole number >= 1, got 0"),
 ])
 def test_bad_rig_files_name_the_file_the_section_and_the_field(tmp_path, change, words):
     path = write(tmp_path, edit(REAL, *change))
