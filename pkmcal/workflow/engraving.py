@@ -8,6 +8,8 @@ The workflow, one function per step:
 2. :func:`engraving_gcode` -- the G-code that burns a dot (or a small cross)
    at each point, compensated (commands = ``compensation.command_from_physical(targets)``)
    or not; or :func:`engrave_on_rig` -- the same driven through a Rig.
+   :func:`write_engraving_jobs` writes the programs of a verification and the
+   job file (:data:`JOB_FILE`) that lets ``pkmcal engrave process`` read the scans.
 3. Scan the sheet (1200 dpi greyscale, no auto-crop or deskew), and
    :func:`process_scan` -- detect the marks, match them to the grid, register
    (rigid least squares), and the error maps :func:`engraving_error_maps`,
@@ -28,16 +30,23 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm.auto import tqdm
 
+from pkmcal.common.atomic import atomic_write
+from pkmcal.drivers.base import CompensatedMachine
 from pkmcal.errormap import ErrorMap, deviation_stats
-from pkmcal.vision.engraved import (MarkDetection, MarkMatch, RegistrationReport, ScanError,
-                                    ScannerCalibration, calibrate_scanner, detect_marks, match_marks)
+from pkmcal.sim.engrave import BurnSpec, SheetSpec, burn_marks
+from pkmcal.sim.scanner import ScannerSpec, scan_reference, scan_sheet
+from pkmcal.vision.engraved import (MarkDetection, MarkMatch, RegistrationReport, ScanError, ScannerCalibration,
+                                    calibrate_scanner, detect_marks, engraving_fiducials, match_marks)
 from pkmcal.workspace import PAPER_RADIUS
 
 __all__ = ["A4_LANDSCAPE", "DIALECTS", "engraving_grid", "engraving_fiducials", "engraving_order", "engraving_gcode",
            "EngraveRun", "engrave_on_rig", "engraving_error_maps", "ScanFileError", "read_scan", "process_scan",
-           "EngravingResult", "verify_by_engraving", "preview_image"]
+           "EngravingResult", "verify_by_engraving", "preview_image", "engraving_rows", "gcode_commands", "JOB_FILE",
+           "UNCOMPENSATED_JOB", "engraving_job", "write_engraving_jobs"]
 
 A4_LANDSCAPE = (297.0, 210.0)
 # dwell: how G4 takes its time; sync: the command that waits for the moves before the laser fires
@@ -103,52 +112,6 @@ def engraving_grid(spacing: float = 4.0, radius: float | None = None, sheet=A4_L
     return np.column_stack([x[keep], y[keep]]) + np.asarray(center, dtype=float)
 
 
-def engraving_fiducials(points, spacing: float | None = None) -> np.ndarray:
-    """Three orientation marks: an L at cell centres of the grid near its (-x, -y) corner.
-
-    The L's corner ``c``, ``c + (2 s, 0)`` (the long arm, along +x) and
-    ``c + (0, s)`` (the short arm, along +y), each in the middle of four grid
-    points, so they need no room outside the grid and cannot be taken for
-    grid marks. The triangle is scalene: its image in a scan tells a turned
-    sheet from an upside-down or a mirrored one.
-
-    Parameters
-    ----------
-    points : (N, 2) array_like
-        The grid [mm].
-    spacing : float, optional
-        Its spacing [mm]; default the median nearest-neighbour distance.
-
-    Returns
-    -------
-    fiducials : (3, 2) ndarray [mm], in the order corner, long arm, short arm.
-    """
-    from scipy.spatial import cKDTree
-
-    p = np.asarray(points, dtype=float)[:, :2]
-    if spacing is None:
-        spacing = float(np.median(cKDTree(p).query(p, k=2)[0][:, 1]))
-    s = float(spacing)
-    tree = cKDTree(p)
-    origin = p[np.argmin(p[:, 0] + p[:, 1])]
-    cells = p + 0.5 * s
-
-    def has_corners(c):
-        corners = c + 0.5 * s * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]])
-        return bool(np.all(tree.query(corners)[0] < 1e-6 * s))
-
-    order = np.argsort(cells[:, 0] + cells[:, 1] + 1e-6 * cells[:, 0])
-    arms = np.array([[0.0, 0.0], [2 * s, 0.0], [0.0, s]])
-    for k in order:
-        c = cells[k]
-        # one cell in from the edge, so a trimmed row never takes a corner away
-        if all(has_corners(c + a) for a in arms) and has_corners(c - np.array([s, 0.0])) and \
-                has_corners(c - np.array([0.0, s])):
-            return c + arms
-    raise ValueError(f"the grid ({len(p)} points, spacing {s:g} mm, corner near ({origin[0]:.1f}, {origin[1]:.1f})) "
-                     "is too small to hold the L of orientation marks; use a larger grid")
-
-
 def engraving_order(points) -> np.ndarray:
     """Zig-zag order of (N, 2) points: rows of y from low to high, x alternating (shortest travel)."""
     p = np.asarray(points, dtype=float)
@@ -159,6 +122,35 @@ def engraving_order(points) -> np.ndarray:
         sel = sel[np.argsort(p[sel, 0])]
         out.append(sel if k % 2 == 0 else sel[::-1])
     return np.concatenate(out) if out else np.zeros(0, dtype=int)
+
+
+def engraving_rows(points) -> tuple[np.ndarray, np.ndarray]:
+    """The row of each point in the zig-zag of :func:`engraving_order`, and its direction of travel.
+
+    Parameters
+    ----------
+    points : (N, 2) array_like
+        The grid [mm].
+
+    Returns
+    -------
+    row : (N,) ndarray of int
+        Row index, 0 for the lowest y (rows are the values of y rounded to 1 nm).
+    even : (N,) ndarray of bool
+        True on the even rows, which the path runs towards +x; the odd rows
+        run towards -x. A carriage's backlash flips with the direction, so the
+        two sets of rows may sit apart (notebook 07, section 5).
+
+    Examples
+    --------
+    >>> row, even = engraving_rows([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+    >>> row.tolist(), even.tolist()
+    ([0, 0, 1], [True, True, False])
+    """
+    p = np.asarray(points, dtype=float)
+    y = np.round(p[:, 1], 6)
+    row = np.searchsorted(np.unique(y), y)
+    return row, row % 2 == 0
 
 
 def _targets(points, fiducials, z):
@@ -308,6 +300,111 @@ def engraving_gcode(points, compensation=None, *, fiducials="auto", dialect: str
     return "\n".join(lines) + "\n"
 
 
+def gcode_commands(text: str) -> list[str]:
+    """The lines of a program that the controller executes: without the comment lines.
+
+    Two engraving programs with the same moves but another header (compensation
+    file, sha256) give the same list.
+
+    Parameters
+    ----------
+    text : str
+        A program of :func:`engraving_gcode`.
+
+    Returns
+    -------
+    list of str
+        Its lines, except those starting with ``;`` (a move's trailing comment stays).
+    """
+    return [line for line in text.splitlines() if not line.startswith(";")]
+
+
+# The job file beside the engraving programs: how the grid was made, so that the
+# scans can be read without the notebook (pkmcal engrave process --job).
+JOB_FILE = "engraving_job.json"
+UNCOMPENSATED_JOB = "engraving_uncompensated.gcode"
+
+
+def engraving_job(spacing: float = 4.0, radius: float | None = None, sheet=A4_LANDSCAPE, *, margin: float = 10.0,
+                  z: float = 0.0, compensation_file=None) -> dict:
+    """The content of the job file (:data:`JOB_FILE`): the grid's settings and the compensation used.
+
+    Parameters
+    ----------
+    spacing, radius, sheet, margin
+        As :func:`engraving_grid` (radius default: the paper's 127.49 mm).
+    z : float
+        The engraving plane [mm].
+    compensation_file : path, optional
+        The compensation of the compensated job.
+
+    Returns
+    -------
+    dict
+        ``spacing``, ``radius`` [mm], ``sheet`` [mm], ``margin`` [mm], ``points``
+        (the grid's size, a check), ``z`` [mm] and ``map`` (the compensation
+        file or None).
+    """
+    radius = PAPER_RADIUS if radius is None else radius
+    points = engraving_grid(spacing, radius, sheet, margin=margin)
+    return {"spacing": spacing, "radius": radius, "sheet": list(sheet), "margin": margin, "points": int(len(points)),
+            "z": z, "map": None if compensation_file is None else str(compensation_file)}
+
+
+def write_engraving_jobs(folder, compensations=None, *, spacing: float = 4.0, radius: float | None = None,
+                         sheet=A4_LANDSCAPE, margin: float = 10.0, z: float = 0.0, dialect: str = "marlin",
+                         compensation_files=None) -> dict[str, str]:
+    """Write the engraving programs of a verification and the job file that describes them.
+
+    One program without compensation (:data:`UNCOMPENSATED_JOB`) and one per
+    compensation, ``engraving_compensated_<name>.gcode``, all on the grid of
+    :func:`engraving_grid` with the orientation L of :func:`engraving_fiducials`;
+    and :data:`JOB_FILE` (:func:`engraving_job`), naming the first
+    compensation's file. The files are written atomically.
+
+    Parameters
+    ----------
+    folder : path
+        Where the files go (created).
+    compensations : mapping of str to Compensation, optional
+        The compensated jobs, by scheme name, in order.
+    spacing, radius, sheet, margin : as :func:`engraving_grid`
+    z : float
+        The engraving plane [mm].
+    dialect : {"marlin", "reprap", "grbl"}
+        As :func:`engraving_gcode`.
+    compensation_files : mapping of str to path, optional
+        Each compensation's JSON file, named with its sha256 in the program's
+        header (and the first one in the job file).
+
+    Returns
+    -------
+    dict of str to str
+        File name -> program text, the uncompensated one first.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    compensations = dict(compensations or {})
+    files = dict(compensation_files or {})
+    unknown = sorted(set(files) - set(compensations))
+    if unknown:
+        raise ValueError(f"write_engraving_jobs: compensation_files names {unknown}, which are not among the "
+                         f"compensations {list(compensations)}")
+    radius = PAPER_RADIUS if radius is None else radius
+    points = engraving_grid(spacing, radius, sheet, margin=margin)
+    fid = engraving_fiducials(points, spacing)
+    jobs = {UNCOMPENSATED_JOB: engraving_gcode(points, None, fiducials=fid, dialect=dialect, z=z)}
+    for name, comp in compensations.items():
+        jobs[f"engraving_compensated_{name}.gcode"] = engraving_gcode(points, comp, fiducials=fid, dialect=dialect,
+                                                                       z=z, compensation_file=files.get(name))
+    for fname, text in jobs.items():
+        atomic_write(folder / fname, text)
+    first = next(iter(compensations), None)
+    job = engraving_job(spacing, radius, sheet, margin=margin, z=z, compensation_file=files.get(first))
+    atomic_write(folder / JOB_FILE, json.dumps(job, indent=2))
+    return jobs
+
+
 @dataclass
 class EngraveRun:
     """What :func:`engrave_on_rig` did, in the order it did it.
@@ -387,9 +484,6 @@ def engrave_on_rig(rig, points, compensation=None, *, fiducials="auto", power: f
     OutsideRegionError
         A target outside the compensation's region (nothing has moved).
     """
-    from tqdm.auto import tqdm
-
-    from pkmcal.drivers.base import CompensatedMachine
 
     if not 0 < float(power) <= 1:
         raise ValueError(f"power must be the laser output in (0, 1], got {power!r}")
@@ -485,7 +579,6 @@ def read_scan(path) -> np.ndarray:
     ScanFileError
         Naming the file: missing, empty, or not an image OpenCV can decode.
     """
-    import cv2
 
     p = Path(path)
     if not p.is_file():
@@ -503,7 +596,6 @@ def read_scan(path) -> np.ndarray:
 
 def preview_image(image: np.ndarray, height: int = 1400) -> tuple[np.ndarray, float]:
     """A downscaled copy of a scan (area averaging) and its scale [preview px per scan px]."""
-    import cv2
 
     H, W = image.shape[:2]
     if H <= height:
@@ -685,8 +777,6 @@ def verify_by_engraving(rig, compensation=None, *, spacing: float = 4.0, dpi: fl
         With the G-code of the run, the engraving record and the scan's ground
         truth (``truth``, ``truth_point``: for tests and benchmarks only).
     """
-    from pkmcal.sim.engrave import BurnSpec, SheetSpec, burn_marks
-    from pkmcal.sim.scanner import ScannerSpec, scan_reference, scan_sheet
 
     world = getattr(rig, "world", None)
     if world is None or not hasattr(world, "burns"):

@@ -1,5 +1,6 @@
 """Tests of pkmcal.workflow.engraving: the engraving verification workflow (grid, G-code, rig, scan -> error maps)."""
 
+import json
 import re
 
 import numpy as np
@@ -7,9 +8,10 @@ import pytest
 
 from pkmcal.compensation import Compensation, OutsideRegionError, Region
 from pkmcal.drivers import open_sim_rig
-from pkmcal.workflow.engraving import (EngravingResult, ScanFileError, engrave_on_rig, engraving_error_maps,
-                                       engraving_fiducials, engraving_gcode, engraving_grid, engraving_order, process_scan,
-                                       read_scan, verify_by_engraving)
+from pkmcal.workflow.engraving import (JOB_FILE, UNCOMPENSATED_JOB, EngravingResult, ScanFileError, engrave_on_rig,
+                                       engraving_error_maps, engraving_fiducials, engraving_gcode, engraving_grid,
+                                       engraving_job, engraving_order, engraving_rows, gcode_commands, process_scan,
+                                       read_scan, verify_by_engraving, write_engraving_jobs)
 from pkmcal.fitting import PolynomialFitter
 from pkmcal.sim import OracleCompensation
 from pkmcal.sim.engrave import SheetSpec, burn_marks
@@ -392,3 +394,58 @@ def test_verify_by_engraving_before_and_after():
     assert after.error_x.meta["compensated"] is True
     with pytest.raises(TypeError, match="simulated rig"):
         verify_by_engraving(type("R", (), {"world": None})(), None)
+
+
+# -- the jobs of a verification: rows, programs, job file ----------------------------------------------------------
+
+def test_rows_follow_the_zigzag():
+    pts = engraving_grid(4.0, 30.0)
+    row, even = engraving_rows(pts)
+    o = engraving_order(pts)
+    assert np.all(np.diff(row[o]) >= 0)                       # the path takes the rows in turn
+    same = np.diff(row[o]) == 0
+    step = np.diff(pts[o, 0])[same]
+    assert np.all(step[even[o][1:][same]] > 0) and np.all(step[~even[o][1:][same]] < 0)   # +x on even rows
+    assert row[np.argmin(pts[:, 1])] == 0 and row.max() == len(np.unique(pts[:, 1])) - 1
+
+
+def test_gcode_commands_drop_the_comment_lines_only(tmp_path):
+    pts = engraving_grid(4.0, 20.0)
+    text = engraving_gcode(pts)
+    cmds = gcode_commands(text)
+    assert not any(c.startswith(";") for c in cmds) and cmds[0] == "G21"
+    assert len(cmds) == len(text.splitlines()) - sum(line.startswith(";") for line in text.splitlines())
+    assert any(" ; p0 target" in c for c in cmds)             # a move keeps its target
+    comp = sample_compensation()
+    path = tmp_path / "comp.json"
+    comp.save(path)
+    assert gcode_commands(engraving_gcode(pts, comp, compensation_file=path)) == gcode_commands(engraving_gcode(pts, comp))
+
+
+def test_write_engraving_jobs(tmp_path):
+    comps = {"poly": sample_compensation(), "other": sample_compensation(135.0)}
+    files = {}
+    for name, comp in comps.items():
+        files[name] = tmp_path / f"compensation_{name}.json"
+        comp.save(files[name])
+    jobs = write_engraving_jobs(tmp_path / "jobs", comps, spacing=5.0, radius=60.0, dialect="grbl",
+                                compensation_files=files)
+    assert list(jobs) == [UNCOMPENSATED_JOB, "engraving_compensated_poly.gcode", "engraving_compensated_other.gcode"]
+    pts = engraving_grid(5.0, 60.0)
+    fid = engraving_fiducials(pts, 5.0)
+    assert jobs[UNCOMPENSATED_JOB] == engraving_gcode(pts, None, fiducials=fid, dialect="grbl")
+    assert jobs["engraving_compensated_poly.gcode"] == engraving_gcode(pts, comps["poly"], fiducials=fid,
+                                                                       dialect="grbl", compensation_file=files["poly"])
+    for fname, text in jobs.items():
+        assert (tmp_path / "jobs" / fname).read_text() == text
+    job = json.loads((tmp_path / "jobs" / JOB_FILE).read_text())
+    assert job == {"spacing": 5.0, "radius": 60.0, "sheet": [297.0, 210.0], "margin": 10.0, "points": len(pts),
+                   "z": 0.0, "map": str(files["poly"])}
+    assert job == engraving_job(5.0, 60.0, compensation_file=files["poly"])
+    # only the uncompensated job, the paper's grid
+    only = write_engraving_jobs(tmp_path / "plain")
+    assert list(only) == [UNCOMPENSATED_JOB]
+    assert json.loads((tmp_path / "plain" / JOB_FILE).read_text())["points"] == 2693
+    assert engraving_job()["map"] is None and engraving_job()["radius"] == 127.49
+    with pytest.raises(ValueError, match=r"\['nothing'\]"):
+        write_engraving_jobs(tmp_path / "bad", comps, compensation_files={"nothing": files["poly"]})
