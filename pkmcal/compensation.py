@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from pkmcal.common.atomic import atomic_write
-from pkmcal.common.checks import positive
+from pkmcal.common.checks import finite_vector, positive
 from pkmcal.fitting import Fitter, fitter_from_dict
 
 __all__ = ["Region", "OutsideRegionError", "CompensationFileError", "Compensation",
@@ -56,11 +56,9 @@ class Region:
     radius: float
 
     def __post_init__(self):
-        c = np.asarray(self.center, dtype=float)
-        if c.shape != (2,) or not np.isfinite(c).all():
-            raise ValueError(f"region center must be two finite numbers (x, y) [mm], got {self.center!r}")
+        center = finite_vector(self.center, "region center", size=2, unit="mm", hint="x, y")
         radius = positive(self.radius, "region radius", unit="mm")
-        object.__setattr__(self, "center", (float(c[0]), float(c[1])))
+        object.__setattr__(self, "center", center)
         object.__setattr__(self, "radius", radius)
 
     def contains(self, points_xy, tol: float = 1e-9) -> np.ndarray:

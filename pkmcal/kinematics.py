@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from pkmcal.common.checks import positive
+from pkmcal.common.checks import finite_vector, positive
 
 __all__ = [
     "DeltaGeometry",
@@ -48,13 +48,6 @@ class UnreachableError(ValueError):
     def __init__(self, message: str, indices):
         super().__init__(message)
         self.indices = np.asarray(indices, dtype=int)
-
-
-def _triple(value, name: str) -> tuple[float, float, float]:
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (3,))
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"DeltaGeometry.{name} must be finite, got {value!r}")
-    return tuple(float(v) for v in arr)
 
 
 @dataclass(frozen=True)
@@ -97,7 +90,8 @@ class DeltaGeometry:
         for f in fields(self):
             if f.name in ("tower_radius", "_cache"):
                 continue
-            object.__setattr__(self, f.name, _triple(getattr(self, f.name), f.name))
+            object.__setattr__(self, f.name, finite_vector(getattr(self, f.name), f"DeltaGeometry.{f.name}", size=3,
+                                                           broadcast=True, hint="towers A, B, C"))
         for tower, length, scale in zip("ABC", self.rod_length, self.carriage_scale):
             positive(length, f"DeltaGeometry.rod_length of tower {tower}", unit="mm")
             positive(scale, f"DeltaGeometry.carriage_scale of tower {tower}", hint="1 = nominal steps per mm")

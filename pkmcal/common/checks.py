@@ -2,7 +2,8 @@
 
 Every checker takes the value, the name of the field as the user wrote it (``"timeout"``,
 ``"max_correction"``) and, optionally, where the value came from (a file and section, a device,
-a function), and returns the value converted to a float (:func:`whole`: an int). A bad value
+a function), and returns the value converted to a float (:func:`whole`: an int;
+:func:`finite_vector`: a tuple of floats). A bad value
 raises a ValueError (or the subclass given as ``error``) whose message names the place, the field
 and the value, and says what is expected, so that the user knows what to fix:
 
@@ -45,7 +46,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
-__all__ = ["positive", "non_negative", "finite", "whole"]
+__all__ = ["positive", "non_negative", "finite", "whole", "finite_vector"]
 
 
 def positive(value, name: str, where: str | None = None, *, unit: str | None = None, hint: str | None = None,
@@ -177,6 +178,55 @@ def whole(value, name: str, where: str | None = None, *, unit: str | None = None
     if n is not None and (minimum is None or n >= minimum) and (maximum is None or n <= maximum):
         return n
     raise error(_message(value, name, where, "a whole number" + _bounds(minimum, maximum), unit, hint))
+
+
+def finite_vector(value, name: str, where: str | None = None, *, size: int, unit: str | None = None,
+                  hint: str | None = None, broadcast: bool = False,
+                  error: Callable[[str], Exception] = ValueError) -> tuple[float, ...]:
+    """``value`` as a tuple of ``size`` floats, checked to be finite: a point, an offset, a pair of scales.
+
+    Parameters
+    ----------
+    value : sequence of numbers, (size,) array, or a number if ``broadcast``
+        The value as given.
+    name, where, unit, hint, error
+        As for :func:`positive`; ``hint`` names the components (``"x, y, z"``).
+    size : int
+        How many numbers.
+    broadcast : bool
+        A single number stands for all ``size`` of them (one rod length for the three towers).
+
+    Returns
+    -------
+    (size,) tuple of float
+
+    Raises
+    ------
+    ValueError
+        (or ``error``) ``"<where>: <name> must be <size> finite numbers [<unit>] (<hint>), got <value!r>"``
+        (with ``broadcast``: ``"a finite number or <size> finite numbers"``).
+
+    Examples
+    --------
+    >>> finite_vector([1, 2.5], "laser_offset", size=2, unit="mm")
+    (1.0, 2.5)
+    >>> finite_vector(350, "rod_length", size=3, broadcast=True)
+    (350.0, 350.0, 350.0)
+    >>> finite_vector((0.0, float("nan")), "region center", size=2, unit="mm", hint="x, y")
+    Traceback (most recent call last):
+    ...
+    ValueError: region center must be 2 finite numbers [mm] (x, y), got (0.0, nan)
+    """
+    try:
+        a = np.asarray(value, dtype=float)
+        if broadcast:
+            a = np.broadcast_to(a, (size,))
+    except (TypeError, ValueError):
+        a = None
+    if a is not None and a.shape == (size,) and np.isfinite(a).all():
+        return tuple(float(v) for v in a)
+    expected = f"a finite number or {size} finite numbers" if broadcast else f"{size} finite numbers"
+    raise error(_message(value, name, where, expected, unit, hint))
 
 
 def _number(value, strict: bool) -> float:

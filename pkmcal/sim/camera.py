@@ -35,26 +35,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pkmcal.common.checks import non_negative, positive, whole
+from pkmcal.common.checks import finite_vector, non_negative, positive, whole
 from pkmcal.vision.intrinsics import UNDISTORT_CRITERIA, Intrinsics
 
 __all__ = ["BoardSpec", "CameraSpec", "LightSpec", "CameraPose", "Raster", "raster_for", "render_scene",
            "plane_homography", "board_from_xy", "project_board", "render_calibration_views",
            "render_board_view", "calibration_view_poses"]
-
-
-def _pair(v, name) -> tuple[float, float]:
-    t = tuple(float(x) for x in v)
-    if len(t) != 2 or not all(map(math.isfinite, t)):
-        raise ValueError(f"{name} must be 2 finite numbers, got {v!r}")
-    return t
-
-
-def _triple(v, name) -> tuple[float, float, float]:
-    t = tuple(float(x) for x in v)
-    if len(t) != 3 or not all(map(math.isfinite, t)):
-        raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
-    return t
 
 
 def _rot2(deg: float) -> np.ndarray:
@@ -131,17 +117,16 @@ class BoardSpec:
         if len(sq) != 2 or min(sq) < 2:
             raise ValueError(f"board squares must be 2 counts of at least 2, got {self.squares!r}")
         object.__setattr__(self, "squares", sq)
-        object.__setattr__(self, "origin", _pair(self.origin, "board origin"))
-        ps = _pair(self.print_scale, "board print_scale")
+        object.__setattr__(self, "origin", finite_vector(self.origin, "board origin", size=2, unit="mm"))
+        ps = finite_vector(self.print_scale, "board print_scale", size=2, hint="along u, v")
         for axis, s in zip("uv", ps):
             positive(s, f"board print_scale along {axis}", hint="printed / nominal size")
         object.__setattr__(self, "print_scale", ps)
-        refl = _pair(self.reflectance, "board reflectance")
+        refl = finite_vector(self.reflectance, "board reflectance", size=2, hint="black, white")
         if not all(0.0 <= r <= 1.0 for r in (*refl, self.background)):
             raise ValueError(f"reflectances must lie in [0, 1], got {refl} and background {self.background!r}")
         object.__setattr__(self, "reflectance", refl)
-        if not self.margin >= 0:
-            raise ValueError(f"board margin must not be negative [mm], got {self.margin!r}")
+        non_negative(self.margin, "board margin", unit="mm", hint="the white border around the squares")
 
     @property
     def size(self) -> tuple[float, float]:
@@ -256,12 +241,10 @@ class CameraSpec:
             object.__setattr__(self, name, whole(getattr(self, name), f"camera {name}", unit="px", minimum=16))
         for name in ("fx", "fy"):
             positive(getattr(self, name), f"camera {name}", unit="px")
-        d = tuple(float(x) for x in self.dist)
-        if len(d) != 5 or not all(map(math.isfinite, d)):
-            raise ValueError(f"camera dist must be 5 numbers (k1, k2, p1, p2, k3), got {self.dist!r}")
-        object.__setattr__(self, "dist", d)
-        object.__setattr__(self, "mount_offset", _triple(self.mount_offset, "camera mount_offset"))
-        object.__setattr__(self, "mount_rotation", _triple(self.mount_rotation, "camera mount_rotation"))
+        object.__setattr__(self, "dist", finite_vector(self.dist, "camera dist", size=5, hint="k1, k2, p1, p2, k3"))
+        object.__setattr__(self, "mount_offset", finite_vector(self.mount_offset, "camera mount_offset", size=3, unit="mm"))
+        object.__setattr__(self, "mount_rotation", finite_vector(self.mount_rotation, "camera mount_rotation", size=3,
+                                                                unit="deg", hint="roll, pitch, yaw"))
         for name, unit in (("jitter_shift", "mm"), ("jitter_tilt", "deg"), ("noise", "grey levels"), ("blur", "px"),
                            ("gain", "grey levels per unit radiance"), ("black_level", "grey levels"),
                            ("frame_time", "s")):
@@ -331,7 +314,7 @@ class LightSpec:
         if not 0 <= self.led_falloff < 1:
             raise ValueError(f"led_falloff must lie in [0, 1), got {self.led_falloff!r}")
         positive(self.laser_sigma, "laser_sigma", unit="mm", hint="the spot's Gaussian radius on the table")
-        object.__setattr__(self, "laser_offset", _pair(self.laser_offset, "laser_offset"))
+        object.__setattr__(self, "laser_offset", finite_vector(self.laser_offset, "laser_offset", size=2, unit="mm"))
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pkmcal.common.checks import positive
+from pkmcal.common.checks import finite_vector, positive
 
 __all__ = ["SheetSpec", "BurnSpec", "MarkSet", "burn_marks", "mark_darkness", "reference_marks"]
 
@@ -66,9 +66,9 @@ class SheetSpec:
     thickness: float = 0.3
 
     def __post_init__(self):
-        size = tuple(float(v) for v in self.size)
-        if len(size) != 2 or not all(np.isfinite(size)) or min(size) <= 0:
-            raise ValueError(f"sheet size must be two positive lengths [mm], got {self.size!r}")
+        size = finite_vector(self.size, "sheet size", size=2, unit="mm", hint="length along x, width along y")
+        for label, v in zip(("length", "width"), size):
+            positive(v, f"sheet {label}", unit="mm")
         object.__setattr__(self, "size", size)
         object.__setattr__(self, "offset", tuple(float(v) for v in self.offset))
         positive(self.reflectance, "sheet reflectance", maximum=1,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pkmcal.board import board_layout
-from pkmcal.common.checks import finite, non_negative, positive, whole
+from pkmcal.common.checks import finite, finite_vector, non_negative, positive, whole
 from pkmcal.drivers.controller import GcodeController
 from pkmcal.drivers.digimatic import DigimaticIndicator
 from pkmcal.drivers.safety import Envelope, check_compensation
@@ -117,6 +117,25 @@ def test_whole_bounds_and_strict():
     assert whole(np.int32(64), "field 'width'", strict=True) == 64
     with pytest.raises(ValueError, match=r"^f.toml: field 'width' must be a whole number, got 64.0$"):
         whole(64.0, "field 'width'", "f.toml", strict=True)
+
+
+def test_finite_vector_returns_a_tuple_of_floats():
+    out = finite_vector(np.array([1, 2], dtype=np.int64), "laser_offset", size=2)
+    assert out == (1.0, 2.0) and all(type(v) is float for v in out)
+    assert finite_vector([350.0], "rod_length", size=3, broadcast=True) == (350.0,) * 3
+    assert finite_vector((1, 2, 3), "rod_length", size=3, broadcast=True) == (1.0, 2.0, 3.0)
+
+
+@pytest.mark.parametrize("value", [(1.0,), (1.0, 2.0, 3.0), (0.0, np.inf), ("a", 1), None, 5.0, [[1.0, 2.0]]])
+def test_finite_vector_refuses_a_wrong_size_or_a_non_finite_number(value):
+    with pytest.raises(ValueError, match=rf"^home: center must be 2 finite numbers \[mm\] \(x, y\), "
+                                         rf"got {re.escape(repr(value))}$"):
+        finite_vector(value, "center", "home", size=2, unit="mm", hint="x, y")
+
+
+def test_finite_vector_broadcast_says_a_single_number_will_do():
+    with pytest.raises(ValueError, match=r"^rod_length must be a finite number or 3 finite numbers, got \(1.0, 2.0\)$"):
+        finite_vector((1.0, 2.0), "rod_length", size=3, broadcast=True)
 
 
 def test_the_users_raise_through_it():

@@ -22,6 +22,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pkmcal.common.checks import finite_vector
+
 __all__ = ["GcodeError", "GcodeState", "Move", "ParsedLine", "MoveRecord", "iter_moves", "expand_move",
            "arc_pieces", "split_terminator", "count_decimals", "word_value", "KIND_PASS", "KIND_MOVE",
            "KIND_SET_POSITION", "KIND_LOSE_POSITION"]
@@ -310,10 +312,7 @@ class GcodeState:
         if arcs not in _ARCS:
             raise ValueError(f"arcs must be 'segment' or 'refuse', got {arcs!r}")
         if home_position is not None:
-            h = np.asarray(home_position, dtype=float)
-            if h.shape != (3,) or not np.isfinite(h).all():
-                raise ValueError(f"home_position must be three finite numbers (x, y, z) [mm], got {home_position!r}")
-            home_position = [float(v) for v in h]
+            home_position = list(finite_vector(home_position, "home_position", size=3, unit="mm", hint="x, y, z"))
         self.source = str(source)
         self.home_position = home_position
         self.bare_g92 = bare_g92
