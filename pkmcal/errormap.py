@@ -21,7 +21,7 @@ import pandas as pd
 from pkmcal.common.atomic import atomic_write
 
 __all__ = ["ErrorMap", "z_error_map", "deviation_stats", "table2_frame", "TABLE2_COLUMNS", "SETUPS",
-           "default_setup"]
+           "default_setup", "robust_keep"]
 
 TABLE2_COLUMNS = ["setup", "direction", "stage", "scheme", "mean_abs", "max_abs", "points"]
 """Columns of the tidy Table II. ``setup`` is the measurement: "indicator" (z), "camera_laser" (x, y)
@@ -130,7 +130,29 @@ class ErrorMap:
                    flags, head.get("meta", {}), physical)
 
 
-def _robust_keep(values: np.ndarray, k: float, floor: float) -> np.ndarray:
+def robust_keep(values: np.ndarray, k: float, floor: float) -> np.ndarray:
+    """Which readings of one grid point to keep: within ``k`` robust sigmas of their median.
+
+    Parameters
+    ----------
+    values : (M,) ndarray
+        The readings of one point over the cycles [mm].
+    k : float
+        How many sigmas a reading may lie from the median.
+    floor : float
+        Smallest sigma [mm]: the MAD of a few nearly equal readings would otherwise reject
+        a reading that is off by a micrometre.
+
+    Returns
+    -------
+    (M,) ndarray of bool
+        True for the readings kept; all of them when there are fewer than three (no majority).
+
+    Examples
+    --------
+    >>> robust_keep(np.array([1.000, 1.001, 1.002, 1.9]), k=5.0, floor=0.004).tolist()
+    [True, True, True, False]
+    """
     if len(values) < 3:
         return np.ones(len(values), dtype=bool)
     med = np.median(values)
@@ -170,7 +192,7 @@ def z_error_map(records: pd.DataFrame, points, *, outlier_k: float = 5.0, outlie
     if datum.size == 0:
         raise ValueError("the session has no datum readings (phase 'datum'); it cannot be referenced "
                          "to the table. Re-run the z scan, which starts with the datum touches.")
-    c0 = float(np.mean(datum[_robust_keep(datum, outlier_k, outlier_floor)]))
+    c0 = float(np.mean(datum[robust_keep(datum, outlier_k, outlier_floor)]))
     scan = records[records["phase"] == "scan"]
     idx = scan["point"].to_numpy(int)
     if idx.size and (idx.min() < 0 or idx.max() >= len(pts)):
@@ -190,7 +212,7 @@ def z_error_map(records: pd.DataFrame, points, *, outlier_k: float = 5.0, outlie
     for s, e in zip(starts, ends):
         p = idx_s[s]
         v = read_s[s:e]
-        keep = _robust_keep(v, outlier_k, outlier_floor)
+        keep = robust_keep(v, outlier_k, outlier_floor)
         good = v[keep]
         count[p] = good.size
         rejected[p] = v.size - good.size

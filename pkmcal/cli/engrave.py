@@ -15,12 +15,10 @@ from pkmcal.compensation import Compensation
 from pkmcal.errormap import table2_frame
 from pkmcal.export.plots import figure_8, figure_9, save_figure
 from pkmcal.vision.engraved import ScanError
-from pkmcal.workflow.engraving import engraving_fiducials, engraving_gcode, engraving_grid, process_scan
+from pkmcal.workflow.engraving import (JOB_FILE, UNCOMPENSATED_JOB, engraving_fiducials, engraving_gcode, engraving_grid,
+                                      engraving_job, process_scan)
 
 __all__ = ["add_parser", "JOB_FILE"]
-
-JOB_FILE = "engraving_job.json"
-
 
 def _gcode(args) -> int:
     out = Path(args.out)
@@ -32,7 +30,7 @@ def _gcode(args) -> int:
         kw["power"] = args.power
     written = []
     out.mkdir(parents=True, exist_ok=True)
-    plain = out / "engraving_uncompensated.gcode"
+    plain = out / UNCOMPENSATED_JOB
     atomic_write(plain, engraving_gcode(points, None, **kw))
     written.append(plain)
     if args.map:
@@ -41,8 +39,8 @@ def _gcode(args) -> int:
         atomic_write(comp_file, engraving_gcode(points, comp, compensation_file=args.map,
                                                 extrapolate=args.extrapolate, **kw))
         written.append(comp_file)
-    job = {"spacing": args.spacing, "radius": args.radius, "sheet": list(args.sheet), "margin": args.margin,
-           "points": int(len(points)), "z": args.z, "map": str(args.map) if args.map else None}
+    job = engraving_job(args.spacing, args.radius, (args.sheet[0], args.sheet[1]), margin=args.margin, z=args.z,
+                        compensation_file=args.map or None)
     atomic_write(out / JOB_FILE, json.dumps(job, indent=2))
     written.append(out / JOB_FILE)
     print(f"{len(points)} grid points and 3 orientation marks; wrote " + ", ".join(str(p) for p in written))

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from pkmcal.common.atomic import atomic_write
 from pkmcal.common.images import read_image
-from pkmcal.errormap import ErrorMap, _robust_keep
+from pkmcal.errormap import ErrorMap, robust_keep
 from pkmcal.session import Session
 from pkmcal.vision.corners import DetectionFailure
 from pkmcal.vision.datum import RigidTransform, fit_rigid, unwrap_squares
@@ -231,7 +231,7 @@ def xy_error_maps(results: pd.DataFrame, grid: CircularGrid, *, square: float = 
         if rows.size == 0:
             flags[p] = "excluded" if p in excluded_points else f"missing: {reasons.get(p, 'no image')}"
             continue
-        keep = _robust_keep(phys[rows, 0], outlier_k, outlier_floor) & _robust_keep(phys[rows, 1], outlier_k,
+        keep = robust_keep(phys[rows, 0], outlier_k, outlier_floor) & robust_keep(phys[rows, 1], outlier_k,
                                                                                        outlier_floor)
         use = rows[keep]
         count[p] = use.size
