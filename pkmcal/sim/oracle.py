@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pkmcal.common.inversion import fixed_point_inverse
 from pkmcal.sim.world import SimWorld
 
 __all__ = ["OracleCompensation"]
@@ -29,7 +30,8 @@ class OracleCompensation:
         Direction of the last carriage motion before a reading (+1 up, -1 down);
         the z protocol feeds down onto the table, so (-1, -1, -1).
     tol : float
-        Convergence tolerance of the fixed-point inversion [mm].
+        Convergence tolerance of the fixed-point inversion [mm] (at most
+        :attr:`max_iter` iterations; see :meth:`command_from_physical`).
     datum : (3,) floats or None
         The z datum of the protocol: the uncompensated touch at this point is
         z = 0 of the machine frame (the z scan's datum, the grid centre). None:
@@ -37,6 +39,8 @@ class OracleCompensation:
     """
 
     name = "oracle"
+    max_iter = 50
+    """Most iterations of the fixed-point inversion (the true error's gradient is far below 1: tens at most)."""
 
     def __init__(self, world: SimWorld, directions=(-1.0, -1.0, -1.0), tol: float = 1e-10,
                  datum=(0.0, 0.0, 0.0)):
@@ -55,16 +59,17 @@ class OracleCompensation:
         return p
 
     def command_from_physical(self, targets, *, extrapolate: bool = True) -> np.ndarray:
-        """(N, 3) or (3,) physical targets -> commands [mm] (fixed-point iteration)."""
+        """(N, 3) or (3,) physical targets -> commands [mm].
+
+        By the fixed-point iteration of :func:`pkmcal.common.inversion.fixed_point_inverse`,
+        until a step below ``tol``. If it has not converged after :attr:`max_iter`
+        iterations, the last iterate is returned as it is (the simulator's
+        error terms are smooth: it converges in a few iterations).
+        """
         t = np.asarray(targets, dtype=float)
         single = t.ndim == 1
         t = np.atleast_2d(t)
-        r = t.copy()
-        for _ in range(50):
-            step = t - self.physical_from_command(r)
-            r += step
-            if np.max(np.abs(step)) < self.tol:
-                break
+        r = fixed_point_inverse(self.physical_from_command, t, tol=self.tol, max_iter=self.max_iter).x
         return r[0] if single else r
 
     def deviation(self, targets) -> np.ndarray:
