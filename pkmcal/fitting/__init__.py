@@ -1,11 +1,17 @@
 """Fitting schemes for the deviation maps Δx^d, Δy^d, Δz^d as functions of (x, y).
 
-``SCHEMES`` maps scheme names to factories:
+Every scheme is registered in :mod:`pkmcal.fitting.registry` (importing this
+package fills it); :data:`SCHEMES` maps the names to factories:
 
 - ``"cubic"``: :class:`PolynomialFitter` of degree 3 (the paper's eq. 9);
-- ``"poly"``: :class:`PolynomialFitter` with a ``degree`` keyword;
+- ``"poly"``: :class:`PolynomialFitter` with a ``degree`` keyword; ``"polyN"`` is degree N;
 - ``"bilinear"``: :class:`BilinearGridFitter` (section 4, 4 neighbouring nodes);
 - ``"bicubic"``: :class:`BicubicGridFitter`.
+
+Firmware bed meshes:
+
+- ``"mesh_rrf"``: :class:`RRFMeshFitter` (RepRapFirmware's ``heightmap.csv``);
+- ``"mesh_klipper"``: :class:`KlipperMeshFitter` (Klipper's ``bed_mesh``).
 
 Scattered-data, Gaussian-process and model-based schemes:
 
@@ -14,19 +20,28 @@ Scattered-data, Gaussian-process and model-based schemes:
 - ``"gp"``: :class:`GaussianProcessFitter` (kriging, with a predictive std);
 - ``"model"``: :class:`ModelFitter` (the identified delta geometry, :mod:`pkmcal.fitting.identify`);
 - ``"hybrid"``: :class:`HybridFitter` (model plus a modeless scheme on its residual).
+
+:func:`make_fitter` and :func:`fitter_from_dict` are the registry's
+:func:`~pkmcal.fitting.registry.make` and :func:`~pkmcal.fitting.registry.from_dict`.
 """
 
 from __future__ import annotations
 
-import re
-from typing import Callable
-
 from pkmcal.fitting.base import Fitter, NotFittedError
+from pkmcal.fitting.gp import GaussianProcessFitter
 from pkmcal.fitting.grid import BicubicGridFitter, BilinearGridFitter
+from pkmcal.fitting.mesh import KlipperMeshFitter, RRFMeshFitter
+from pkmcal.fitting.model import HybridFitter, ModelFitter
 from pkmcal.fitting.polynomial import PolynomialFitter, monomial_exponents
+from pkmcal.fitting.rbf import RBFFitter
+from pkmcal.fitting.registry import SCHEMES, register
+from pkmcal.fitting.registry import from_dict as fitter_from_dict
+from pkmcal.fitting.registry import make as make_fitter
+from pkmcal.fitting.scattered import CloughTocherFitter
 
 __all__ = ["Fitter", "NotFittedError", "PolynomialFitter", "BilinearGridFitter", "BicubicGridFitter",
-           "make_fitter", "fitter_from_dict", "SCHEMES", "monomial_exponents"]
+           "make_fitter", "fitter_from_dict", "SCHEMES", "monomial_exponents", "RRFMeshFitter", "KlipperMeshFitter",
+           "RBFFitter", "CloughTocherFitter", "GaussianProcessFitter", "ModelFitter", "HybridFitter"]
 
 
 def _cubic(**kwargs) -> PolynomialFitter:
@@ -36,87 +51,14 @@ def _cubic(**kwargs) -> PolynomialFitter:
     return PolynomialFitter(degree=3, **kwargs)
 
 
-SCHEMES: dict[str, Callable[..., Fitter]] = {
-    "cubic": _cubic,
-    "poly": PolynomialFitter,
-    "bilinear": BilinearGridFitter,
-    "bicubic": BicubicGridFitter,
-}
-
-# How each stored scheme name is rebuilt (fitter_from_dict); "cubic" and
-# "polyN" are matched by pattern below.
-_FROM_DICT: dict[str, Callable[[dict], Fitter]] = {
-    "bilinear": BilinearGridFitter.from_dict,
-    "bicubic": BicubicGridFitter.from_dict,
-}
-
-# --- firmware-style meshes (mesh.py) ---
-from pkmcal.fitting.mesh import KlipperMeshFitter, RRFMeshFitter  # noqa: E402
-
-SCHEMES["mesh_rrf"] = RRFMeshFitter
-SCHEMES["mesh_klipper"] = KlipperMeshFitter
-_FROM_DICT["mesh_rrf"] = RRFMeshFitter.from_dict
-_FROM_DICT["mesh_klipper"] = KlipperMeshFitter.from_dict
-__all__ += ["RRFMeshFitter", "KlipperMeshFitter"]
-
-# --- scattered-data, Gaussian-process and model-based schemes ---
-from pkmcal.fitting.gp import GaussianProcessFitter  # noqa: E402
-from pkmcal.fitting.model import HybridFitter, ModelFitter  # noqa: E402
-from pkmcal.fitting.rbf import RBFFitter  # noqa: E402
-from pkmcal.fitting.scattered import CloughTocherFitter  # noqa: E402
-
-SCHEMES["rbf"] = RBFFitter
-SCHEMES["clough_tocher"] = CloughTocherFitter
-SCHEMES["gp"] = GaussianProcessFitter
-SCHEMES["model"] = ModelFitter
-SCHEMES["hybrid"] = HybridFitter
-_FROM_DICT["rbf"] = RBFFitter.from_dict
-_FROM_DICT["clough_tocher"] = CloughTocherFitter.from_dict
-_FROM_DICT["gp"] = GaussianProcessFitter.from_dict
-_FROM_DICT["model"] = ModelFitter.from_dict
-_FROM_DICT["hybrid"] = HybridFitter.from_dict
-__all__ += ["RBFFitter", "CloughTocherFitter", "GaussianProcessFitter", "ModelFitter", "HybridFitter"]
-
-
-def make_fitter(name: str, **kwargs) -> Fitter:
-    """A new, unfitted fitter of the named scheme.
-
-    Parameters
-    ----------
-    name : str
-        A key of :data:`SCHEMES`.
-    **kwargs
-        Passed to the scheme's constructor (e.g. ``degree``, ``ridge``, ``spacing``).
-
-    Raises
-    ------
-    ValueError
-        If the name is unknown (the message lists the known names).
-    """
-    try:
-        factory = SCHEMES[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown fitting scheme {name!r}; known schemes: {', '.join(sorted(SCHEMES))}") from None
-    return factory(**kwargs)
-
-
-def fitter_from_dict(d: dict) -> Fitter:
-    """Rebuild a fitter from :meth:`Fitter.to_dict` output, dispatching on ``d["scheme"]``.
-
-    Raises
-    ------
-    ValueError
-        If ``d`` is not a dict, has no ``"scheme"``, the scheme is unknown, or
-        the stored state is inconsistent.
-    """
-    if not isinstance(d, dict):
-        raise ValueError(f"a fitter must be stored as a JSON object (dict), got {type(d).__name__}")
-    if "scheme" not in d:
-        raise ValueError("fitter is missing field 'scheme'")
-    scheme = d["scheme"]
-    if isinstance(scheme, str) and re.fullmatch(r"cubic|poly\d*", scheme):
-        return PolynomialFitter.from_dict(d)
-    if isinstance(scheme, str) and scheme in _FROM_DICT:
-        return _FROM_DICT[scheme](d)
-    raise ValueError(f"unknown fitting scheme {scheme!r}; known schemes: "
-                     f"{', '.join(sorted(SCHEMES))} (and 'polyN' for a degree-N polynomial)")
+register("cubic", _cubic, PolynomialFitter.from_dict)
+register("poly", PolynomialFitter, PolynomialFitter.from_dict, numbered="degree")
+register("bilinear", BilinearGridFitter, BilinearGridFitter.from_dict, kind="lattice")
+register("bicubic", BicubicGridFitter, BicubicGridFitter.from_dict, kind="lattice")
+register("mesh_rrf", RRFMeshFitter, RRFMeshFitter.from_dict)
+register("mesh_klipper", KlipperMeshFitter, KlipperMeshFitter.from_dict)
+register("rbf", RBFFitter, RBFFitter.from_dict)
+register("clough_tocher", CloughTocherFitter, CloughTocherFitter.from_dict)
+register("gp", GaussianProcessFitter, GaussianProcessFitter.from_dict)
+register("model", ModelFitter, ModelFitter.from_dict, kind="model")
+register("hybrid", HybridFitter, HybridFitter.from_dict, kind="model")
