@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
+
+from pkmcal.studies.compare import run_compare
+from pkmcal.studies.study import load_study, run_study
+
 __all__ = ["add_parser"]
 
 
 def _compare(args) -> int:
-    from pkmcal.studies.compare import run_compare
-
     maps = args.map
     res = run_compare(args.out, maps=maps, machine=args.machine, schemes=args.schemes, spacing=args.spacing,
                       evaluation=args.evaluation, quick=args.quick, measurement=args.measurement, cycles=args.cycles,
@@ -24,15 +27,11 @@ def _compare(args) -> int:
 
 
 def _study(args) -> int:
-    from pkmcal.studies.study import load_study, run_study
-
     study = load_study(args.file)
     executor = None
     if args.workers is not None:
         if args.workers < 1:
             raise ValueError(f"--workers must be at least 1, got {args.workers}")
-        from concurrent.futures import ProcessPoolExecutor
-
         executor = ProcessPoolExecutor(max_workers=args.workers)
     try:
         table = run_study(study, args.out, executor=executor, resume=args.resume, progress=not args.no_progress)

@@ -61,13 +61,14 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
 
+from pkmcal.common.inversion import fixed_point_inverse
 from pkmcal.errormap import ErrorMap
 from pkmcal.kinematics import DeltaGeometry, UnreachableError, carriages_from_position, position_from_carriages
 
 __all__ = ["FAMILIES", "DATUM_PARAMETERS", "PRESETS", "GEOMETRY_NAMES", "DeltaModel", "Degeneracy",
            "IdentificationResult", "Observation", "identify_geometry", "identify_observations",
-           "observations_from_maps", "model_compensation", "hybrid_compensation", "resolve_free", "geometry_vector",
-           "geometry_from_vector"]
+           "observations_from_maps", "resolve_free", "geometry_vector", "geometry_from_vector", "geometry_from_dict",
+           "parameter_basis", "datum_names"]
 
 TOWERS = ("A", "B", "C")
 
@@ -119,7 +120,9 @@ _UNITS = {"tower_radius": "mm", **{f"{n}_{t}": FAMILIES[n][2] for n in _TRIPLES 
 _SCALES = np.array([FAMILIES["tower_radius"][1]] + [FAMILIES[n][1] for n in _TRIPLES for _ in TOWERS])
 
 _SOLVE_TOL = 1e-12
+"""Stopping rule of the model's fixed-point solves [mm]: the largest step of the last iteration."""
 _SOLVE_ITER = 60
+"""Most iterations of the model's fixed-point solves (they take tens at most)."""
 _BOX = 10.0
 """Half-width of the box each least-squares pass may move in, in typical sizes."""
 _LOADING_TOL = 0.1
@@ -226,25 +229,24 @@ class DeltaModel:
     def command_from_physical(self, targets, start=None) -> np.ndarray:
         """(N, 3) physical targets -> (N, 3) commands that reach them [mm].
 
-        Fixed-point iteration c <- c + (t - f_m(c)), which converges because the
+        Fixed-point iteration c <- c + (t - f_m(c))
+        (:func:`pkmcal.common.inversion.fixed_point_inverse`, until a step below
+        1e-12 mm, at most 60 iterations), which converges because the
         deviation's gradient is far below 1 (tens of iterations at most).
         ``start``: (N, 3) first guess (default: the targets).
 
         Raises
         ------
         UnreachableError
-            A target's command leaves the nominal or the true workspace.
+            A target's command leaves the nominal or the true workspace, or its
+            solve does not converge (the last step still 1e-6 mm or more after
+            60 iterations; smaller last steps are accepted).
         """
         t = np.atleast_2d(np.asarray(targets, dtype=float))
-        c = t.copy() if start is None else np.array(start, dtype=float)
-        for _ in range(_SOLVE_ITER):
-            step = t - self.physical_from_command(c)
-            c += step
-            if np.max(np.abs(step), initial=0.0) < _SOLVE_TOL:
-                break
-        else:
-            _not_converged(t, np.abs(step).max(axis=1))
-        return c
+        res = fixed_point_inverse(self.physical_from_command, t, start, tol=_SOLVE_TOL, max_iter=_SOLVE_ITER)
+        if not res.all_converged:
+            _not_converged(t, res.residual)
+        return res.x
 
     def deviation(self, targets) -> np.ndarray:
         """(N, 3) Δr^d = command - target at (N, 3) physical targets [mm] (eq. 7)."""
@@ -252,17 +254,19 @@ class DeltaModel:
         return self.command_from_physical(t) - t
 
     def _at_height(self, xy: np.ndarray, z: np.ndarray, start_z=None) -> tuple[np.ndarray, np.ndarray]:
-        """Commands (N, 3) at x-y whose tool lands at height z, and the positions they reach (N, 3)."""
-        c = np.column_stack([xy, z if start_z is None else start_z])
-        for _ in range(_SOLVE_ITER):
-            p = self.physical_from_command(c)
-            step = z - p[:, 2]
-            c[:, 2] += step
-            if np.max(np.abs(step), initial=0.0) < _SOLVE_TOL:
-                break
-        else:
-            _not_converged(c, np.abs(step))
-        return c, p
+        """Commands (N, 3) at x-y whose tool lands at height z, and the positions (N, 3) reached by the
+        commands of the last iteration (within 1e-12 mm of the returned ones)."""
+        reached = [None]
+
+        def height(cz: np.ndarray) -> np.ndarray:
+            reached[0] = self.physical_from_command(np.column_stack([xy, cz]))
+            return reached[0][:, 2]
+
+        res = fixed_point_inverse(height, z, start_z, tol=_SOLVE_TOL, max_iter=_SOLVE_ITER)
+        c = np.column_stack([xy, res.x])
+        if not res.all_converged:
+            _not_converged(c, res.residual)
+        return c, reached[0]
 
     def command_at_height(self, commanded_xy, z) -> np.ndarray:
         """(N, 3) commands with the given x-y whose tool lands at height z [mm].
@@ -291,14 +295,12 @@ class DeltaModel:
         if height == "physical":
             return self.command_from_physical(np.column_stack([t, np.full(len(t), float(z))]), start)
         c = np.column_stack([t, np.full(len(t), float(z))]) if start is None else np.array(start, dtype=float)
-        for _ in range(_SOLVE_ITER):
-            step = t - self.physical_from_command(c)[:, :2]
-            c[:, :2] += step
-            if np.max(np.abs(step), initial=0.0) < _SOLVE_TOL:
-                break
-        else:
-            _not_converged(t, np.abs(step).max(axis=1))
-        return c
+        cz = c[:, 2].copy()
+        res = fixed_point_inverse(lambda xy: self.physical_from_command(np.column_stack([xy, cz]))[:, :2], t,
+                                  c[:, :2], tol=_SOLVE_TOL, max_iter=_SOLVE_ITER)
+        if not res.all_converged:
+            _not_converged(t, res.residual)
+        return np.column_stack([res.x, cz])
 
     def xy_measured(self, physical_xy, z: float, height: str = "physical") -> np.ndarray:
         """(N, 2) x-y deviation (command - target) as an x-y map measures it [mm].
@@ -328,8 +330,8 @@ class DeltaModel:
         for key in ("nominal", "geometry"):
             if key not in d:
                 raise ValueError(f"{where} is missing field {key!r}")
-        return cls(_geometry_from_dict(d["nominal"], f"{where}, field 'nominal'"),
-                   _geometry_from_dict(d["geometry"], f"{where}, field 'geometry'"), d.get("datum"))
+        return cls(geometry_from_dict(d["nominal"], f"{where}, field 'nominal'"),
+                   geometry_from_dict(d["geometry"], f"{where}, field 'geometry'"), d.get("datum"))
 
 
 def _not_converged(points: np.ndarray, step: np.ndarray) -> None:
@@ -342,7 +344,25 @@ def _not_converged(points: np.ndarray, step: np.ndarray) -> None:
                                f"changes too fast there): {shown}{more}", bad)
 
 
-def _geometry_from_dict(d, where: str) -> DeltaGeometry:
+def geometry_from_dict(d, where: str) -> DeltaGeometry:
+    """A DeltaGeometry from a stored geometry (a dict of its fields) or a DeltaGeometry itself.
+
+    Parameters
+    ----------
+    d : DeltaGeometry or dict
+        The fields of :meth:`DeltaGeometry.to_dict` (mm, deg, -).
+    where : str
+        What is being read, for the error message (e.g. ``"model fitter, field 'nominal'"``).
+
+    Returns
+    -------
+    DeltaGeometry
+
+    Raises
+    ------
+    ValueError
+        Not a dict, unknown fields or invalid values (the message starts with ``where``).
+    """
     if isinstance(d, DeltaGeometry):
         return d
     if not isinstance(d, dict):
@@ -565,7 +585,7 @@ class IdentificationResult:
     model : DeltaModel
         The identified model (nominal, geometry, datum).
     z_plane : float
-        Default working height for :func:`model_compensation` [mm].
+        Default working height for :func:`pkmcal.workflow.calibration.model_compensation` [mm].
     """
 
     nominal: DeltaGeometry
@@ -626,8 +646,27 @@ class IdentificationResult:
 
 # ------------------------------------------------------------- identification
 
-def _parameter_basis(nominal: DeltaGeometry, families, directions) -> tuple[np.ndarray, list[str]]:
-    """(19, k) basis B of the free geometric changes (natural units per unit variable), and the gauges."""
+def parameter_basis(nominal: DeltaGeometry, families, directions) -> tuple[np.ndarray, list[str]]:
+    """The free geometric changes of an identification, and the gauge freedoms held.
+
+    Parameters
+    ----------
+    nominal : DeltaGeometry
+        The controller's geometry.
+    families : iterable of str
+        Free families (:data:`FAMILIES`, e.g. from :func:`resolve_free`).
+    directions : iterable of str
+        The measured directions ("x", "y", "z"); they decide how the gauges are worded.
+
+    Returns
+    -------
+    B : (19, k) ndarray
+        One column per free variable: the change of the geometry vector
+        (:data:`GEOMETRY_NAMES`; mm, deg, -) for a unit change of the variable,
+        which is one typical size of its family (:data:`FAMILIES`).
+    gauges : list of str
+        The exact gauge freedoms removed, in words.
+    """
     cols, gauges = [], []
     zs = _zero_sum_basis()
     for fam in families:
@@ -661,7 +700,19 @@ def _parameter_basis(nominal: DeltaGeometry, families, directions) -> tuple[np.n
     return np.column_stack(cols), gauges
 
 
-def _datum_names(directions) -> list[str]:
+def datum_names(directions) -> list[str]:
+    """The datum parameters (:data:`DATUM_PARAMETERS`) that maps of the given directions fit.
+
+    Parameters
+    ----------
+    directions : iterable of str
+        Measured directions ("x", "y", "z").
+
+    Returns
+    -------
+    list of str
+        ``z_offset`` with z; ``xy_rotation`` with x or y; ``x_offset`` with x; ``y_offset`` with y.
+    """
     names = []
     if "z" in directions:
         names.append("z_offset")
@@ -935,8 +986,8 @@ def identify_observations(observations: list[Observation], nominal: DeltaGeometr
     directions = sorted({o.direction for o in observations})
     n_points = {d: int(sum(len(o.values) for o in observations if o.direction == d)) for d in directions}
     start = nominal if start is None else start
-    B, gauges = _parameter_basis(nominal, families, directions)
-    dnames = _datum_names(directions)
+    B, gauges = parameter_basis(nominal, families, directions)
+    dnames = datum_names(directions)
     n_unknown = B.shape[1] + len(dnames)
     if sum(n_points.values()) <= n_unknown:
         raise ValueError(f"too few points: identifying {n_unknown} parameters needs more than {n_unknown} "
@@ -1104,7 +1155,7 @@ def identify_geometry(maps, nominal: DeltaGeometry, *, free="full", z_plane: flo
         A preset of :data:`PRESETS` (``"rrf4"``, ``"rrf6"``, ``"rrf7"``,
         ``"full"``) or families of :data:`FAMILIES`.
     z_plane : float
-        Working height [mm] that :func:`model_compensation` uses by default.
+        Working height [mm] that :func:`pkmcal.workflow.calibration.model_compensation` uses by default.
     weights : "auto", None or dict
         Weight [1/mm] of each direction's residuals. "auto": a first unweighted
         pass, then each direction weighted by 1 / its rms residual (only if
@@ -1169,93 +1220,3 @@ def identify_geometry(maps, nominal: DeltaGeometry, *, free="full", z_plane: flo
     return identify_observations(observations_from_maps(maps, xy_height), nominal, free=free, start=start,
                                  weights=weights, loss=loss, f_scale=f_scale, null_tol=null_tol, std_tol=std_tol,
                                  regularization=regularization, max_nfev=max_nfev, z_plane=z_plane)
-
-
-def model_compensation(result: IdentificationResult, region, *, z: float | None = None, directions=None,
-                       exact_inverse: bool | None = None):
-    """A :class:`~pkmcal.compensation.Compensation` from an identified geometry.
-
-    Parameters
-    ----------
-    result : IdentificationResult
-    region : Region
-        The calibrated region (e.g. :func:`pkmcal.workflow.calibration.region_of` of a map).
-    z : float, optional
-        Working height of the compensated plane [mm]; default ``result.z_plane``.
-    directions : iterable of str, optional
-        Directions to compensate; default: those that were measured.
-    exact_inverse : bool, optional
-        Give the model's exact inverse rather than the deviation as the maps
-        measure it (see :class:`~pkmcal.fitting.model.ModelFitter`); only right
-        when the model holds every error, e.g. a simulated machine with
-        geometric errors only.
-
-    Returns
-    -------
-    Compensation
-        Whose fitters are :class:`~pkmcal.fitting.model.ModelFitter` objects
-        (scheme "model") built on ``result``.
-    """
-    from pkmcal.compensation import Compensation
-    from pkmcal.fitting.model import ModelFitter
-
-    dirs = result.directions if directions is None else tuple(directions)
-    bad = [d for d in dirs if d not in ("x", "y", "z")]
-    if bad:
-        raise ValueError(f"unknown direction(s) {bad}; use 'x', 'y', 'z'")
-    zz = result.z_plane if z is None else float(z)
-    fitters = {d: ModelFitter(geometry=result.nominal, direction=d, z=zz, identified=result,
-                              exact_inverse=exact_inverse) for d in dirs}
-    meta = {f"{d}_scheme": "model" for d in dirs}
-    meta["model_free"] = list(result.free)
-    meta["model_rms"] = dict(result.rms)
-    return Compensation(**fitters, region=region, meta=meta)
-
-
-def hybrid_compensation(result: IdentificationResult, maps, region, *, residual: str = "bicubic",
-                        residual_options: dict | None = None, z: float | None = None):
-    """A Compensation whose fitters are the identified model plus a residual scheme per map.
-
-    Parameters
-    ----------
-    result : IdentificationResult
-        A (joint) identification, e.g. ``identify_geometry(maps, nominal)``.
-    maps : ErrorMap, list of ErrorMap, or dict direction -> ErrorMap
-        The maps whose residuals to fit (usually those identified from). The z
-        map is fitted at its commanded x-y; x and y maps at their physical
-        positions (``ErrorMap.physical``), as :func:`pkmcal.workflow.calibration.fit_xy` does.
-    region : Region
-        The calibrated region.
-    residual, residual_options
-        The residual scheme and its keyword arguments (:class:`~pkmcal.fitting.model.HybridFitter`).
-    z : float, optional
-        Working height [mm]; default ``result.z_plane``.
-
-    Returns
-    -------
-    Compensation
-        With a "hybrid" fitter for each map's direction.
-    """
-    from pkmcal.compensation import Compensation
-    from pkmcal.fitting.model import HybridFitter
-
-    zz = result.z_plane if z is None else float(z)
-    fitters, meta = {}, {}
-    for obs_map in (maps.values() if isinstance(maps, dict) else [maps] if isinstance(maps, ErrorMap) else maps):
-        if not isinstance(obs_map, ErrorMap):
-            raise ValueError(f"maps must hold ErrorMap objects, got {type(obs_map).__name__}")
-        d = obs_map.direction
-        ok = obs_map.usable
-        if d == "z":
-            pts = obs_map.points[ok, :2]
-        else:
-            if obs_map.physical is None:
-                raise ValueError(f"the {d} error map carries no physical positions; build it with xy_error_maps")
-            ok &= np.isfinite(obs_map.physical[:, :2]).all(axis=1)
-            pts = obs_map.physical[ok, :2]
-        f = HybridFitter(result.nominal, d, zz, residual=residual, identified=result,
-                         residual_options=residual_options)
-        fitters[d] = f.fit(pts, obs_map.deviation[ok])
-        meta[f"{d}_scheme"] = f"hybrid({residual})"
-    meta["model_free"] = list(result.free)
-    return Compensation(**fitters, region=region, meta=meta)

@@ -32,10 +32,14 @@ import json
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pkmcal.fitting.identify import (DeltaModel, IdentificationResult, Observation, _geometry_from_dict, _parameter_basis,
-                                     _datum_names, identify_observations, resolve_free)
-from pkmcal.kinematics import DeltaGeometry
+from pkmcal.fitting import registry
 from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.grid import GridFitter
+from pkmcal.fitting.identify import (DeltaModel, IdentificationResult, Observation, datum_names, geometry_from_dict,
+                                     identify_observations, parameter_basis, resolve_free)
+from pkmcal.fitting.lattice import infer_spacing, lattice_indices
+from pkmcal.fitting.scattered import CloughTocherFitter
+from pkmcal.kinematics import DeltaGeometry
 
 __all__ = ["ModelFitter", "HybridFitter"]
 
@@ -119,7 +123,7 @@ class ModelFitter(Fitter):
         if geometry is None:
             raise ValueError("scheme 'model' needs geometry=<the controller's nominal DeltaGeometry> "
                              "(e.g. load_machine_spec(...).nominal, or the firmware's delta settings)")
-        self.geometry = _geometry_from_dict(geometry, "geometry")
+        self.geometry = geometry_from_dict(geometry, "geometry")
         self.direction = direction
         self.z = float(z)
         if xy_height not in ("physical", "commanded"):
@@ -169,8 +173,8 @@ class ModelFitter(Fitter):
                 f"joint={self.joint}, exact_inverse={self.exact_inverse}) [{state}]")
 
     def _n_unknowns(self) -> int:
-        B, _ = _parameter_basis(self.geometry, self.free, [self.direction])
-        return B.shape[1] + len(_datum_names([self.direction]))
+        B, _ = parameter_basis(self.geometry, self.free, [self.direction])
+        return B.shape[1] + len(datum_names([self.direction]))
 
     def _observation(self, pts: np.ndarray, vals: np.ndarray) -> Observation:
         if self.direction == "z":
@@ -283,14 +287,14 @@ class ModelFitter(Fitter):
         scheme = require_field(d, "scheme", where)
         if scheme != cls.name:
             raise ValueError(f"{where}: expected scheme 'model', got {scheme!r}")
-        nominal = _geometry_from_dict(require_field(d, "nominal", where), f"{where}, field 'nominal'")
+        nominal = geometry_from_dict(require_field(d, "nominal", where), f"{where}, field 'nominal'")
         f = cls(geometry=nominal, direction=d.get("direction", "z"), z=d.get("z", 0.0), free=d.get("free", "full"),
                 exact_inverse=d.get("exact_inverse"), xy_height=d.get("xy_height", "physical"),
                 **dict(d.get("options") or {}))
         ident = d.get("identified")
         if ident is None:
             return f
-        g = _geometry_from_dict(require_field(ident, "geometry", f"{where}, field 'identified'"),
+        g = geometry_from_dict(require_field(ident, "geometry", f"{where}, field 'identified'"),
                                 f"{where}, field 'identified.geometry'")
         f.model_ = DeltaModel(nominal, g, ident.get("datum"))
         f.joint = bool(d.get("joint", False))
@@ -309,8 +313,8 @@ class HybridFitter(Fitter):
     geometry, direction, z, free, identified
         As for :class:`ModelFitter`.
     residual : str
-        Scheme of the residual (any of :data:`pkmcal.fitting.SCHEMES` but
-        "model" and "hybrid"), e.g. "bicubic", "rbf", "cubic".
+        Scheme of the residual (any name of :mod:`pkmcal.fitting.registry` but
+        those of kind "model"), e.g. "bicubic", "rbf", "cubic", "poly5".
     residual_options : dict, optional
         Keyword arguments of the residual scheme (JSON-serialisable).
     **model_options
@@ -342,11 +346,7 @@ class HybridFitter(Fitter):
 
     def __init__(self, geometry=None, direction: str = "z", z: float = 0.0, residual: str = "bicubic",
                  free="full", identified=None, residual_options: dict | None = None, **model_options):
-        from pkmcal.fitting import SCHEMES
-
-        if not isinstance(residual, str) or residual not in SCHEMES:
-            raise ValueError(f"unknown residual scheme {residual!r}; known schemes: {', '.join(sorted(SCHEMES))}")
-        if residual in ("model", "hybrid"):
+        if registry.scheme(residual, "residual scheme").kind == "model":
             raise ValueError(f"residual scheme {residual!r} would model the geometry twice; use a modeless "
                              "scheme such as 'bicubic', 'rbf' or 'cubic'")
         if residual_options is not None and not isinstance(residual_options, dict):
@@ -364,8 +364,7 @@ class HybridFitter(Fitter):
         return self.model.direction
 
     def _make_residual(self) -> Fitter:
-        from pkmcal.fitting import make_fitter
-        return make_fitter(self.residual, **self.residual_options)
+        return registry.make(self.residual, **self.residual_options)
 
     @property
     def is_fitted(self) -> bool:
@@ -394,7 +393,6 @@ class HybridFitter(Fitter):
         resid = vals - self.model.measured(pts)
         fitter = self._make_residual()
         resampled = False
-        from pkmcal.fitting.grid import GridFitter
         if isinstance(fitter, GridFitter) and not _on_lattice(fitter, pts):
             pts_r, resid_r = _resample_to_lattice(fitter, pts, resid)
             fitter.fit(pts_r, resid_r)
@@ -429,8 +427,6 @@ class HybridFitter(Fitter):
 
     @classmethod
     def from_dict(cls, d: dict) -> "HybridFitter":
-        from pkmcal.fitting import fitter_from_dict
-
         where = "hybrid fitter"
         scheme = require_field(d, "scheme", where)
         if scheme != cls.name:
@@ -445,7 +441,7 @@ class HybridFitter(Fitter):
         if not model.is_fitted:
             raise ValueError(f"{where}: field 'residual' is set but the model part has no identified geometry")
         try:
-            f.residual_fitter_ = fitter_from_dict(d["residual"])
+            f.residual_fitter_ = registry.from_dict(d["residual"])
         except ValueError as exc:
             raise ValueError(f"{where}, field 'residual': {exc}") from None
         f.result_ = dict(d.get("result") or {})
@@ -453,20 +449,15 @@ class HybridFitter(Fitter):
 
 
 def _on_lattice(fitter, pts: np.ndarray) -> bool:
-    from pkmcal.fitting.lattice import LATTICE_TOL, infer_spacing
-
     try:
         spacing = fitter.spacing if fitter.spacing is not None else infer_spacing(pts)
     except ValueError:
         return False
-    f = (pts - np.asarray(fitter.origin)) / spacing
-    return bool(np.all(np.abs(f - np.rint(f)) <= LATTICE_TOL))
+    return bool(lattice_indices(pts, spacing, fitter.origin)[1].all())
 
 
 def _resample_to_lattice(fitter, pts: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lattice nodes inside the points' convex hull and the Clough-Tocher residual there."""
-    from pkmcal.fitting.scattered import CloughTocherFitter
-
     if fitter.spacing is not None:
         h = fitter.spacing
     else:

@@ -37,8 +37,15 @@ import pandas as pd
 
 from pkmcal.common.atomic import atomic_write
 from pkmcal.errormap import ErrorMap
-from pkmcal.studies.evaluate import EVALUATIONS, best_schemes, evaluate_map, pooled, resolve_scheme
-from pkmcal.fitting import SCHEMES
+from pkmcal.export.firmware import load_firmware_map
+from pkmcal.export.plots import save_figure
+from pkmcal.fitting.registry import resolve as resolve_scheme
+from pkmcal.sim.spec import load_machine_spec
+from pkmcal.studies.evaluate import EVALUATIONS, best_schemes, evaluate_map, pooled
+from pkmcal.studies.plots import figure_learning_curves, figure_residual_maps, plot_scheme_bars
+from pkmcal.studies.realmaps import list_real_maps, load_real_map
+from pkmcal.studies.study import DEFAULT_SPACINGS, calibrate_and_verify, learning_curve, session_needed
+from pkmcal.workflow.calibration import load_xy_maps, load_z_map
 
 __all__ = ["MAP_SCHEMES", "MACHINE_SCHEMES", "QUICK", "CompareResult", "available_schemes", "load_maps",
            "compare_maps", "compare_machine", "run_compare"]
@@ -64,12 +71,14 @@ class CompareResult:
 
 
 def available_schemes(names: Iterable[str]) -> list[str]:
-    """The names whose scheme is registered in :data:`pkmcal.fitting.SCHEMES` (``polyN`` always is)."""
+    """The names whose scheme is registered in :mod:`pkmcal.fitting.registry` (``polyN`` always is)."""
     out = []
     for n in names:
-        base = "poly" if re.fullmatch(r"poly\d+", n) else n
-        if base in SCHEMES:
-            out.append(n)
+        try:
+            resolve_scheme(n)
+        except ValueError:
+            continue
+        out.append(n)
     return out
 
 
@@ -111,11 +120,9 @@ def load_maps(spec) -> list[tuple[str, ErrorMap]]:
         return [(str(spec.meta.get("source", "map")), spec)]
     s = str(spec)
     try:
-        from pkmcal.studies.realmaps import list_real_maps, load_real_map
-
         real = list_real_maps()
-    except (ImportError, FileNotFoundError):
-        real, load_real_map = [], None
+    except FileNotFoundError:
+        real = []
     if s == "real":
         if not real:
             raise FileNotFoundError("no bundled real maps: they ship with the repository (data/heightmaps/), "
@@ -126,22 +133,13 @@ def load_maps(spec) -> list[tuple[str, ErrorMap]]:
     path = Path(s)
     if path.is_dir():
         if (path / "xy_results.csv").is_file():
-            from pkmcal.workflow.calibration import load_xy_maps
-
             ex, ey, _ = load_xy_maps(path, progress=False)
             return [(path.name, ex), (path.name, ey)]
-        from pkmcal.workflow.calibration import load_z_map
-
         return [(path.name, load_z_map(path))]
     if path.is_file():
         sidecar = path.with_suffix(path.suffix + ".json")
         if path.suffix.lower() == ".csv" and sidecar.is_file():
             return [(path.stem, ErrorMap.load(path))]
-        try:
-            from pkmcal.export.firmware import load_firmware_map
-        except ImportError:
-            raise ValueError(f"{path}: not an error map (no {sidecar.name} beside it), and this pkmcal cannot read "
-                             "firmware maps (pkmcal.export.firmware is missing)") from None
         return [(path.stem, load_firmware_map(path))]
     hint = f"; bundled real maps: real (all), {', '.join(real)}" if real else ""
     raise FileNotFoundError(f"--map {s!r}: no such file, session folder or bundled map{hint}")
@@ -219,9 +217,6 @@ def compare_machine(machine, schemes=None, *, spacing: float | None = None, spac
         the measured maps at ``spacing``), ``after`` ({scheme: {direction:
         ErrorMap}} at ``spacing``), ``settings``.
     """
-    from pkmcal.sim.spec import load_machine_spec
-    from pkmcal.studies.study import DEFAULT_SPACINGS, calibrate_and_verify, learning_curve
-
     spec = load_machine_spec(machine)
     if schemes is None:
         schemes = available_schemes(QUICK["schemes"] if quick else MACHINE_SCHEMES)
@@ -283,8 +278,6 @@ def _pivot(frame: pd.DataFrame, index: list[str], metric: str = "mean_abs") -> p
 
 
 def _save(fig, stem: Path) -> list[Path]:
-    from pkmcal.export.plots import save_figure
-
     return save_figure(fig, stem)
 
 
@@ -316,8 +309,6 @@ def _map_summary(frame: pd.DataFrame, best: pd.DataFrame, evaluation: str, schem
 
 
 def _machine_summary(res: dict, best: pd.DataFrame, files, wall: float) -> str:
-    from pkmcal.studies.study import session_needed
-
     st = res["settings"]
     curve = res["curve"]
     main = curve[curve["spacing"] == st["spacing"]]
@@ -390,8 +381,6 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
     -------
     CompareResult
     """
-    from pkmcal.studies.plots import figure_learning_curves, figure_residual_maps, plot_scheme_bars
-
     if (maps is None) == (machine is None):
         raise ValueError("give exactly one of --map and --machine")
     if evaluation not in EVALUATIONS:

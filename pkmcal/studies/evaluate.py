@@ -46,8 +46,6 @@ below the errors compared here.
 
 from __future__ import annotations
 
-import inspect
-import re
 import time
 import warnings
 from typing import Iterable, Sequence
@@ -57,7 +55,9 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from pkmcal.errormap import ErrorMap
-from pkmcal.fitting import SCHEMES, Fitter, make_fitter
+from pkmcal.fitting.registry import make as make_scheme
+from pkmcal.fitting.registry import resolve as resolve_scheme
+from pkmcal.fitting.registry import scheme_kwargs, schemes_of_kind
 
 __all__ = ["COLUMNS", "METRICS", "EVALUATIONS", "error_metrics", "scheme_kwargs", "resolve_scheme",
            "make_scheme", "fit_timed", "kfold_splits", "map_lattice", "coarse_mask", "kfold", "held_out_grid",
@@ -69,10 +69,9 @@ of the absolute error."""
 COLUMNS = ["source", "direction", "scheme", "evaluation", "fold", *METRICS, "fit_s", "predict_s", "n_train",
            "n_test", "error", "warning"]
 EVALUATIONS = ("kfold", "held-out", "loo")
-MODEL_SCHEMES = ("model", "hybrid")
-"""Schemes that fit a kinematic model and need the nominal geometry, the direction and the plane z."""
-
-_LATTICE_TOL = 1e-6
+MODEL_SCHEMES = schemes_of_kind("model")
+"""Schemes that fit a kinematic model and need the nominal geometry, the direction and the plane z
+(those of kind ``"model"`` in :mod:`pkmcal.fitting.registry`)."""
 
 
 def error_metrics(residuals) -> dict:
@@ -100,89 +99,6 @@ def error_metrics(residuals) -> dict:
     a = np.abs(r)
     return {"mean_abs": float(a.mean()), "rms": float(np.sqrt(np.mean(r * r))), "max_abs": float(a.max()),
             "p95": float(np.percentile(a, 95))}
-
-
-def resolve_scheme(name: str) -> tuple[str, dict]:
-    """The registry name and constructor keywords of a scheme name.
-
-    ``"polyN"`` (e.g. ``"poly5"``) is the polynomial of degree N; other names
-    are keys of :data:`pkmcal.fitting.SCHEMES`.
-
-    Raises
-    ------
-    ValueError
-        Unknown name (the message lists the known ones).
-    """
-    if not isinstance(name, str):
-        raise ValueError(f"a scheme name must be a string, got {name!r}")
-    m = re.fullmatch(r"poly(\d+)", name)
-    if m:
-        return "poly", {"degree": int(m.group(1))}
-    if name not in SCHEMES:
-        raise ValueError(f"unknown fitting scheme {name!r}; known schemes: {', '.join(sorted(SCHEMES))} "
-                         "(and 'polyN' for a degree-N polynomial)")
-    return name, {}
-
-
-def _accepts(factory, key: str) -> bool:
-    try:
-        params = inspect.signature(factory).parameters
-    except (TypeError, ValueError):
-        return False
-    return key in params and params[key].kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD,
-                                                  inspect.Parameter.KEYWORD_ONLY)
-
-
-def scheme_kwargs(name: str, geometry=None, direction: str | None = None, z: float = 0.0, *,
-                  lattice: tuple[float, tuple[float, float]] | None = None) -> dict:
-    """Constructor keywords for scheme ``name`` fitted to one direction's map.
-
-    Parameters
-    ----------
-    name : str
-        Scheme name (see :func:`resolve_scheme`).
-    geometry : DeltaGeometry, optional
-        The controller's nominal geometry; required by ``"model"`` and ``"hybrid"``,
-        which identify the true geometry from the map.
-    direction : {"x", "y", "z"}, optional
-        Which deviation is fitted; required by ``"model"`` and ``"hybrid"``.
-    z : float
-        Height of the measured plane [mm] (``"model"``, ``"hybrid"``).
-    lattice : (spacing, (x0, y0)), optional
-        The measurement lattice [mm]; passed to schemes whose constructor takes
-        ``spacing`` and ``origin`` (the grid interpolators), so that maps whose
-        lattice does not contain (0, 0) can be fitted.
-
-    Returns
-    -------
-    dict
-        Keywords for :func:`pkmcal.fitting.make_fitter` (without the scheme's
-        own, e.g. the degree of ``"polyN"``: see :func:`make_scheme`).
-
-    Raises
-    ------
-    ValueError
-        ``"model"``/``"hybrid"`` without geometry or direction.
-    """
-    base = "poly" if re.fullmatch(r"poly\d+", str(name)) else name
-    kw: dict = {}
-    if base in MODEL_SCHEMES:
-        if geometry is None or direction not in ("x", "y", "z"):
-            raise ValueError(f"scheme {name!r} fits the delta kinematic model: it needs geometry=<the nominal "
-                             f"DeltaGeometry> and direction='x'|'y'|'z' (got geometry={geometry!r}, "
-                             f"direction={direction!r})")
-        kw.update(geometry=geometry, direction=direction, z=float(z))
-    if lattice is not None and base in SCHEMES:
-        factory = SCHEMES[base]
-        if _accepts(factory, "spacing") and _accepts(factory, "origin"):
-            kw.update(spacing=float(lattice[0]), origin=tuple(float(v) for v in lattice[1]))
-    return kw
-
-
-def make_scheme(name: str, **kwargs) -> Fitter:
-    """A new fitter for scheme ``name`` (``"polyN"`` understood), with extra keywords."""
-    base, own = resolve_scheme(name)
-    return make_fitter(base, **{**own, **kwargs})
 
 
 def fit_timed(name: str, train_xy, train_values, test_xy, **kwargs) -> tuple[np.ndarray, float, float]:

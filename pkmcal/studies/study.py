@@ -56,6 +56,7 @@ import hashlib
 import json
 import math
 import re
+import shutil
 import tempfile
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
@@ -63,13 +64,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+import cv2
 import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
 from pkmcal.common.atomic import atomic_write
 from pkmcal.common.tomlfile import read_toml
-from pkmcal.studies.evaluate import METRICS, error_metrics, make_scheme, resolve_scheme, scheme_kwargs
+from pkmcal.compensation import Compensation
+from pkmcal.drivers.sim import open_sim_rig
+from pkmcal.fitting.registry import resolve as resolve_scheme
+from pkmcal.sim.camera import render_calibration_views
+from pkmcal.sim.spec import MachineSpec, MachineSpecError, load_machine_spec, machine_spec_from_dict, preset_names
+from pkmcal.studies.evaluate import METRICS, error_metrics
+from pkmcal.studies.truth import VISION_SIGMA, direct_xy_maps, true_verification
+from pkmcal.vision.intrinsics import calibrate_camera
+from pkmcal.workflow.calibration import fit_map, fit_xy, load_xy_maps, load_z_map, region_of, z_compensation
+from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan
 from pkmcal.workspace import CircularGrid
 
 __all__ = ["DEFAULT_SPACINGS", "MEASUREMENTS", "Z_ONLY_SCHEMES", "RESULT_COLUMNS", "StudyError", "Study", "load_study",
@@ -93,7 +104,7 @@ class StudyError(ValueError):
 
 # =========================================================================== one unit of work
 
-def build_compensation(maps: dict, scheme: str, geometry, *, z: float = 0.0):
+def build_compensation(maps: dict, scheme: str, geometry, *, z: float = 0.0, **kwargs):
     """Fit one scheme to the measured maps: (z-only Compensation, full Compensation).
 
     Parameters
@@ -102,10 +113,15 @@ def build_compensation(maps: dict, scheme: str, geometry, *, z: float = 0.0):
         ``{"z": ErrorMap}`` and/or ``{"x": ErrorMap, "y": ErrorMap}`` (x-y maps
         with physical positions, as from :func:`pkmcal.workflow.calibration.load_xy_maps`).
     scheme : str
-        Scheme name; ``"model"``/``"hybrid"`` get the nominal ``geometry``, the
-        direction and the plane ``z`` (:func:`pkmcal.studies.evaluate.scheme_kwargs`).
+        Scheme name (:mod:`pkmcal.fitting.registry`); the schemes that model the
+        machine (``"model"``/``"hybrid"``) get the nominal ``geometry``, the
+        direction and the plane ``z`` (:func:`pkmcal.fitting.registry.scheme_kwargs`).
     geometry : DeltaGeometry
         The controller's nominal geometry.
+    z : float
+        Height of the measured plane [mm].
+    **kwargs
+        Keywords of the scheme, for every direction (e.g. ``ridge=0.1`` for ``"cubic"``).
 
     Firmware meshes (:data:`Z_ONLY_SCHEMES`) fit z only; their full
     compensation leaves x and y alone.
@@ -116,29 +132,11 @@ def build_compensation(maps: dict, scheme: str, geometry, *, z: float = 0.0):
         The z-only compensation (the z verification runs with it, as in the
         paper) and the full one of eq. 11 (the x-y verification runs with it).
     """
-    from pkmcal.workflow.calibration import fit_map, fit_xy, region_of
-    from pkmcal.compensation import Compensation
-
     fz = fx = fy = None
     if "z" in maps:
-        fz = fit_map(maps["z"], make_scheme(scheme, **scheme_kwargs(scheme, geometry, "z", z)))
+        fz = fit_map(maps["z"], scheme, geometry=geometry, z=float(z), **kwargs)
     if "x" in maps and "y" in maps and scheme not in Z_ONLY_SCHEMES:
-        base, own = resolve_scheme(scheme)
-        kx = {**own, **scheme_kwargs(scheme, geometry, "x", z)}
-        ky = {**own, **scheme_kwargs(scheme, geometry, "y", z)}
-        if kx == ky:
-            fx, fy = fit_xy(maps["x"], maps["y"], base, **kx)
-        else:
-            # Direction-dependent keywords (the model schemes): fit_xy shares its keywords between x
-            # and y, so do what it does for scattered schemes, one direction at a time: fit on the
-            # measured physical positions, values command - physical.
-            ex, ey = maps["x"], maps["y"]
-            if ex.physical is None:
-                raise ValueError("the x-y error maps carry no physical positions; build them with xy_error_maps")
-            ok = ex.usable & ey.usable
-            phys = ex.physical[ok, :2]
-            fx = make_scheme(scheme, **kx).fit(phys, ex.deviation[ok])
-            fy = make_scheme(scheme, **ky).fit(phys, ey.deviation[ok])
+        fx, fy = fit_xy(maps["x"], maps["y"], scheme, geometry=geometry, z=float(z), **kwargs)
     ref = maps["x"] if "x" in maps else maps["z"]
     region = region_of(ref)
     meta = {"scheme": scheme}
@@ -147,10 +145,6 @@ def build_compensation(maps: dict, scheme: str, geometry, *, z: float = 0.0):
 
 
 def _camera_intrinsics(rig, seed: int):
-    import cv2
-
-    from pkmcal.vision.intrinsics import calibrate_camera, render_calibration_views
-
     views = render_calibration_views(rig.camera.spec, n_views=15, pattern_size=(9, 6), square=3.0,
                                      rng=np.random.default_rng(seed))
     return calibrate_camera(views, pattern_size=(9, 6), square=3.0, flags=cv2.CALIB_FIX_K3)
@@ -163,8 +157,6 @@ def _machine_name(machine) -> str:
 
 
 def _load_machine(machine):
-    from pkmcal.sim.spec import MachineSpec, load_machine_spec, machine_spec_from_dict
-
     if isinstance(machine, MachineSpec):
         return machine
     if isinstance(machine, dict):
@@ -238,11 +230,6 @@ def calibrate_and_verify(machine, spacing: float, schemes: Sequence[str], *, cyc
         time [s] of the measurement (``session_s``: the scan that measured that
         direction; ``z_session_s``, ``xy_session_s``: both scans, all cycles).
     """
-    from pkmcal.workflow.calibration import load_xy_maps, load_z_map, z_compensation
-    from pkmcal.drivers.sim import open_sim_rig
-    from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan
-    from pkmcal.studies.truth import VISION_SIGMA, direct_xy_maps, true_verification
-
     if measurement not in MEASUREMENTS:
         raise ValueError(f"measurement must be one of {', '.join(MEASUREMENTS)}, got {measurement!r}")
     dirs = _check_directions(directions)
@@ -277,8 +264,6 @@ def calibrate_and_verify(machine, spacing: float, schemes: Sequence[str], *, cyc
                             progress=progress)
                 ex, ey, _ = load_xy_maps(root / "xy", square=float(rig.camera.board.square), intrinsics=intr,
                                          reprocess=True, progress=progress)
-                import shutil
-
                 shutil.rmtree(root / "xy" / "images", ignore_errors=True)
             maps["x"], maps["y"] = ex, ey
             times["xy"] = float(ex.meta.get("measurement_time_s") or 0.0)
@@ -691,8 +676,6 @@ def study_from_dict(data: dict, *, source: str = "<dict>", base_dir=None) -> Stu
         Naming ``source`` and the field (and, for a sampled machine that is
         not valid, the sample and the machine field).
     """
-    from pkmcal.sim.spec import MachineSpecError, load_machine_spec, machine_spec_from_dict, preset_names
-
     if not isinstance(data, dict):
         raise StudyError(f"{source}: a study must be a table of fields, got {type(data).__name__}")
     for k, v in data.items():

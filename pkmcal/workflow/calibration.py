@@ -1,25 +1,41 @@
-"""From a session on disk to a Compensation, and verification: the z workflow.
+"""From a session on disk to a Compensation, and verification.
 
 Each function is one arrow of the data flow (session -> error map -> fit ->
 compensation -> verification) and can be called on its own from data on disk.
+
+Scheme names are resolved by :mod:`pkmcal.fitting.registry` (``"cubic"``,
+``"poly5"``, ``"bicubic"``, ``"rbf"``, ``"model"``, ...). The fit functions pass
+``**kwargs`` to the scheme (``degree=``, ``ridge=``, ``residual=``, ...). The
+schemes that model the machine (kind ``"model"``) also need the controller's
+nominal geometry, the direction and the working height: the direction comes
+from the map, the height from the map unless ``z=`` is given, and ``geometry=``
+may be passed whatever the scheme (the others ignore it, so one call fits any
+scheme).
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
 
+from pkmcal.common.inversion import fixed_point_inverse
 from pkmcal.compensation import Compensation, Region
 from pkmcal.errormap import ErrorMap, default_setup, deviation_stats, z_error_map
-from pkmcal.fitting import Fitter, make_fitter
-from pkmcal.fitting.grid import GridFitter
-from pkmcal.workflow.procedures import ZScanSettings, run_z_scan, session_grid
+from pkmcal.fitting import Fitter, make_fitter, registry
+from pkmcal.fitting.identify import IdentificationResult
+from pkmcal.fitting.model import HybridFitter, ModelFitter
 from pkmcal.session import Session
+from pkmcal.workflow.procedures import ZScanSettings, run_xy_scan, run_z_scan, session_grid
+from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results, process_xy_session, xy_error_maps
 from pkmcal.workspace import CircularGrid
 
 __all__ = ["load_z_map", "fit_map", "z_compensation", "region_of", "verify_z", "table2_rows", "fit_xy", "load_verification",
-           "xyz_compensation", "load_xy_maps", "verify_xy"]
+           "xyz_compensation", "model_compensation", "hybrid_compensation", "load_xy_maps", "verify_xy"]
+
+_XY_INVERSE_TOL = 1e-9
+"""Stopping rule of fit_xy's inversion of the forward error on the lattice [mm]."""
 
 
 def load_z_map(session_path, **kwargs) -> ErrorMap:
@@ -35,22 +51,16 @@ def load_z_map(session_path, **kwargs) -> ErrorMap:
     return z_error_map(session.records(), grid.points, meta=meta, **kwargs)
 
 
-# Schemes that model the machine: they are told which direction they fit and at which height.
-_MODEL_SCHEMES = ("model", "hybrid")
+def _direction_kwargs(scheme: str, direction: str, emap: ErrorMap, geometry, z, kwargs: dict) -> dict:
+    """The keywords of ``scheme`` fitting ``emap`` as the ``direction`` deviation: the map's context
+    (:func:`pkmcal.fitting.registry.scheme_kwargs`; z defaults to the map's mean commanded height),
+    overridden by the caller's own ``kwargs``."""
+    zz = float(np.nanmean(emap.points[:, 2])) if z is None else z
+    return {**registry.scheme_kwargs(scheme, geometry, kwargs.get("direction", direction), zz), **kwargs}
 
 
-def _scheme_kwargs(scheme, direction: str, emap: ErrorMap, kwargs: dict) -> dict:
-    if scheme not in _MODEL_SCHEMES:
-        return kwargs
-    if "geometry" not in kwargs:
-        raise ValueError(f"scheme {scheme!r} identifies the machine's geometry: pass geometry=<the controller's "
-                         "nominal DeltaGeometry> (e.g. the machine spec's nominal geometry)")
-    out = {"direction": direction, **kwargs}
-    out.setdefault("z", float(np.nanmean(emap.points[:, 2])))
-    return out
-
-
-def fit_map(emap: ErrorMap, scheme: str | Fitter = "cubic", **kwargs) -> Fitter:
+def fit_map(emap: ErrorMap, scheme: str | Fitter = "cubic", *, geometry=None, z: float | None = None,
+            **kwargs) -> Fitter:
     """Fit the inverse map f_m^-1 of one direction as a deviation Delta^d(x, y).
 
     The paper fits the commanded position as a function of the position
@@ -62,10 +72,23 @@ def fit_map(emap: ErrorMap, scheme: str | Fitter = "cubic", **kwargs) -> Fitter:
     emap : ErrorMap
         Only its usable points are fitted (missing and excluded ones are left out).
     scheme : str or Fitter
-        A scheme name (``"cubic"``, ``"bilinear"``, ``"bicubic"``, ``"poly"``) or
-        an unfitted Fitter.
+        A scheme name of :mod:`pkmcal.fitting.registry` (``"cubic"``, ``"poly5"``,
+        ``"bilinear"``, ``"bicubic"``, ``"rbf"``, ``"model"``, ...) or an unfitted Fitter.
+    geometry : DeltaGeometry, optional
+        The controller's nominal geometry; required by the schemes that model the
+        machine (``"model"``, ``"hybrid"``), ignored by the others.
+    z : float, optional
+        Working height of those schemes [mm]; default the map's mean commanded height.
+    **kwargs
+        Keywords of the scheme (e.g. ``degree=5`` for ``"poly"``, ``residual="rbf"``
+        for ``"hybrid"``; ``direction=`` overrides the map's).
+
+    Returns
+    -------
+    Fitter
+        Fitted on the usable points' commanded x-y [mm] and deviations [mm].
     """
-    fitter = (make_fitter(scheme, **_scheme_kwargs(scheme, emap.direction, emap, kwargs))
+    fitter = (make_fitter(scheme, **_direction_kwargs(scheme, emap.direction, emap, geometry, z, kwargs))
               if isinstance(scheme, str) else scheme)
     ok = emap.usable
     if not ok.any():
@@ -85,9 +108,13 @@ def region_of(emap_or_grid) -> Region:
     return Region(center=tuple(g.center), radius=float(g.radius))
 
 
-def z_compensation(emap: ErrorMap, scheme: str | Fitter = "cubic", **kwargs) -> Compensation:
-    """A Compensation whose z direction is fitted to ``emap`` (x and y identity)."""
-    fitter = fit_map(emap, scheme, **kwargs)
+def z_compensation(emap: ErrorMap, scheme: str | Fitter = "cubic", *, geometry=None, z: float | None = None,
+                   **kwargs) -> Compensation:
+    """A Compensation whose z direction is fitted to ``emap`` (x and y identity).
+
+    Parameters as :func:`fit_map`.
+    """
+    fitter = fit_map(emap, scheme, geometry=geometry, z=z, **kwargs)
     return Compensation(z=fitter, region=region_of(emap),
                         meta={"z_scheme": fitter.name, "z_session": emap.meta.get("session")})
 
@@ -115,18 +142,32 @@ def table2_rows(emap: ErrorMap, stage: str, scheme: str, setup: str | None = Non
             **deviation_stats(emap.deviation[emap.usable])}
 
 
-def fit_xy(emap_x: ErrorMap, emap_y: ErrorMap, scheme: str = "cubic", *, iterations: int = 30,
-           **kwargs) -> tuple[Fitter, Fitter]:
+def fit_xy(emap_x: ErrorMap, emap_y: ErrorMap, scheme: str = "cubic", *, iterations: int = 30, geometry=None,
+           z: float | None = None, **kwargs) -> tuple[Fitter, Fitter]:
     """Fit the inverse map f_c in x and y: physical target -> Delta x^d, Delta y^d.
 
     Scattered schemes (the polynomials, as in the paper) are fitted by least
     squares directly on the measured physical positions r^p_i with values
-    r^d_i - r^p_i. Grid schemes need their data on the lattice, which the
-    physical positions are not: they interpolate the *forward* error
-    e(r^d) = r^p - r^d on the commanded lattice, invert it at every lattice node
-    t by the fixed-point iteration r <- t - e(r) (it converges because the
-    error's gradient is far below 1), and interpolate the inverse deviation
+    r^d_i - r^p_i. Grid schemes (kind ``"lattice"``) need their data on the
+    lattice, which the physical positions are not: they interpolate the
+    *forward* error e(r^d) = r^p - r^d on the commanded lattice, invert it at
+    every lattice node t by the fixed-point iteration r <- r + (t - (r + e(r)))
+    (:func:`pkmcal.common.inversion.fixed_point_inverse`; it converges because
+    the error's gradient is far below 1), and interpolate the inverse deviation
     r - t on the lattice.
+
+    Parameters
+    ----------
+    emap_x, emap_y : ErrorMap
+        The x and y maps of one scan, with physical positions.
+    scheme : str
+        Scheme name (:mod:`pkmcal.fitting.registry`).
+    iterations : int
+        Most steps of the grid schemes' inversion. It stops at a step below
+        1e-9 mm; if it has not by then, the last iterate is used as it is (its
+        error is then the last step, far below the measurement's).
+    geometry, z, **kwargs
+        As for :func:`fit_map`; each direction's model scheme is told its direction.
 
     Returns
     -------
@@ -140,41 +181,145 @@ def fit_xy(emap_x: ErrorMap, emap_y: ErrorMap, scheme: str = "cubic", *, iterati
     cmd = emap_x.points[ok, :2]
     phys = emap_x.physical[ok, :2]
     dev = np.column_stack([emap_x.deviation[ok], emap_y.deviation[ok]])
-    kx = _scheme_kwargs(scheme, "x", emap_x, kwargs)
-    ky = _scheme_kwargs(scheme, "y", emap_y, kwargs)
-    probe = make_fitter(scheme, **kx)
-    if not isinstance(probe, GridFitter):
-        fx = probe.fit(phys, dev[:, 0])
+    kx = _direction_kwargs(scheme, "x", emap_x, geometry, z, kwargs)
+    ky = _direction_kwargs(scheme, "y", emap_y, geometry, z, kwargs)
+    if registry.scheme(scheme).kind != "lattice":
+        fx = make_fitter(scheme, **kx).fit(phys, dev[:, 0])
         fy = make_fitter(scheme, **ky).fit(phys, dev[:, 1])
         return fx, fy
-    ex = probe.fit(cmd, -dev[:, 0])
-    ey = make_fitter(scheme, **kwargs).fit(cmd, -dev[:, 1])
-    r = cmd.copy()
-    for _ in range(iterations):
-        nxt = cmd - np.column_stack([ex.predict(r), ey.predict(r)])
-        step = np.max(np.abs(nxt - r))
-        r = nxt
-        if step < 1e-9:
-            break
-    inv = r - cmd
-    fx = make_fitter(scheme, **kwargs).fit(cmd, inv[:, 0])
-    fy = make_fitter(scheme, **kwargs).fit(cmd, inv[:, 1])
+    ex = make_fitter(scheme, **kx).fit(cmd, -dev[:, 0])
+    ey = make_fitter(scheme, **ky).fit(cmd, -dev[:, 1])
+    # Where the commands r reach: r^p = r + e(r); the inverse at the lattice nodes.
+    inverse = fixed_point_inverse(lambda r: r + np.column_stack([ex.predict(r), ey.predict(r)]), cmd,
+                                  tol=_XY_INVERSE_TOL, max_iter=iterations)
+    inv = inverse.x - cmd
+    fx = make_fitter(scheme, **kx).fit(cmd, inv[:, 0])
+    fy = make_fitter(scheme, **ky).fit(cmd, inv[:, 1])
     return fx, fy
 
 
 def xyz_compensation(emap_x: ErrorMap, emap_y: ErrorMap, emap_z: ErrorMap | None, xy_scheme: str = "cubic",
-                     z_scheme: str | None = None, **kwargs) -> Compensation:
+                     z_scheme: str | None = None, *, geometry=None, z: float | None = None,
+                     z_kwargs: dict | None = None, **kwargs) -> Compensation:
     """The full compensation of eq. 11: x and y fitted to the x-y maps, z to the z map.
 
-    ``z_scheme`` defaults to ``xy_scheme``. The region is the x-y grid's circle.
+    Parameters
+    ----------
+    emap_x, emap_y : ErrorMap
+        The x-y maps (:func:`fit_xy`).
+    emap_z : ErrorMap or None
+        The z map (:func:`fit_map`); None leaves z alone.
+    xy_scheme : str
+        Scheme of x and y.
+    z_scheme : str, optional
+        Scheme of z; default ``xy_scheme``.
+    geometry, z
+        As for :func:`fit_map`, for every direction.
+    z_kwargs : dict, optional
+        Keywords of the z scheme; default ``**kwargs`` when z is fitted with the
+        x-y scheme, none for another scheme.
+    **kwargs
+        Keywords of the x-y scheme (e.g. ``degree=5`` for ``"poly"``).
+
+    Returns
+    -------
+    Compensation
+        Its region is the x-y grid's circle.
     """
-    fx, fy = fit_xy(emap_x, emap_y, xy_scheme, **kwargs)
+    fx, fy = fit_xy(emap_x, emap_y, xy_scheme, geometry=geometry, z=z, **kwargs)
     zs = z_scheme or xy_scheme
-    fz = fit_map(emap_z, zs, **(kwargs if zs in _MODEL_SCHEMES else {})) if emap_z is not None else None
+    if z_kwargs is None:
+        z_kwargs = kwargs if zs == xy_scheme else {}
+    fz = fit_map(emap_z, zs, geometry=geometry, z=z, **z_kwargs) if emap_z is not None else None
     meta = {"x_scheme": fx.name, "y_scheme": fy.name, "z_scheme": fz.name if fz is not None else None,
             "xy_session": emap_x.meta.get("session"),
             "z_session": emap_z.meta.get("session") if emap_z is not None else None}
     return Compensation(x=fx, y=fy, z=fz, region=region_of(emap_x), meta=meta)
+
+
+def model_compensation(result: IdentificationResult, region: Region, *, z: float | None = None, directions=None,
+                       exact_inverse: bool | None = None) -> Compensation:
+    """A :class:`~pkmcal.compensation.Compensation` from an identified geometry.
+
+    Parameters
+    ----------
+    result : IdentificationResult
+        From :func:`pkmcal.fitting.identify.identify_geometry`.
+    region : Region
+        The calibrated region (e.g. :func:`region_of` of a map).
+    z : float, optional
+        Working height of the compensated plane [mm]; default ``result.z_plane``.
+    directions : iterable of str, optional
+        Directions to compensate; default: those that were measured.
+    exact_inverse : bool, optional
+        Give the model's exact inverse rather than the deviation as the maps
+        measure it (see :class:`~pkmcal.fitting.model.ModelFitter`); only right
+        when the model holds every error, e.g. a simulated machine with
+        geometric errors only.
+
+    Returns
+    -------
+    Compensation
+        Whose fitters are :class:`~pkmcal.fitting.model.ModelFitter` objects
+        (scheme "model") built on ``result``.
+    """
+    dirs = result.directions if directions is None else tuple(directions)
+    bad = [d for d in dirs if d not in ("x", "y", "z")]
+    if bad:
+        raise ValueError(f"unknown direction(s) {bad}; use 'x', 'y', 'z'")
+    zz = result.z_plane if z is None else float(z)
+    fitters = {d: ModelFitter(geometry=result.nominal, direction=d, z=zz, identified=result,
+                              exact_inverse=exact_inverse) for d in dirs}
+    meta = {f"{d}_scheme": "model" for d in dirs}
+    meta["model_free"] = list(result.free)
+    meta["model_rms"] = dict(result.rms)
+    return Compensation(**fitters, region=region, meta=meta)
+
+
+def hybrid_compensation(result: IdentificationResult, maps, region: Region, *, residual: str = "bicubic",
+                        residual_options: dict | None = None, z: float | None = None) -> Compensation:
+    """A Compensation whose fitters are the identified model plus a residual scheme per map.
+
+    Parameters
+    ----------
+    result : IdentificationResult
+        A (joint) identification, e.g. ``pkmcal.fitting.identify.identify_geometry(maps, nominal)``.
+    maps : ErrorMap, list of ErrorMap, or dict direction -> ErrorMap
+        The maps whose residuals to fit (usually those identified from). The z
+        map is fitted at its commanded x-y; x and y maps at their physical
+        positions (``ErrorMap.physical``), as :func:`fit_xy` does.
+    region : Region
+        The calibrated region.
+    residual, residual_options
+        The residual scheme and its keyword arguments (:class:`~pkmcal.fitting.model.HybridFitter`).
+    z : float, optional
+        Working height [mm]; default ``result.z_plane``.
+
+    Returns
+    -------
+    Compensation
+        With a "hybrid" fitter for each map's direction.
+    """
+    zz = result.z_plane if z is None else float(z)
+    fitters, meta = {}, {}
+    for obs_map in (maps.values() if isinstance(maps, dict) else [maps] if isinstance(maps, ErrorMap) else maps):
+        if not isinstance(obs_map, ErrorMap):
+            raise ValueError(f"maps must hold ErrorMap objects, got {type(obs_map).__name__}")
+        d = obs_map.direction
+        ok = obs_map.usable
+        if d == "z":
+            pts = obs_map.points[ok, :2]
+        else:
+            if obs_map.physical is None:
+                raise ValueError(f"the {d} error map carries no physical positions; build it with xy_error_maps")
+            ok &= np.isfinite(obs_map.physical[:, :2]).all(axis=1)
+            pts = obs_map.physical[ok, :2]
+        f = HybridFitter(result.nominal, d, zz, residual=residual, identified=result,
+                         residual_options=residual_options)
+        fitters[d] = f.fit(pts, obs_map.deviation[ok])
+        meta[f"{d}_scheme"] = f"hybrid({residual})"
+    meta["model_free"] = list(result.free)
+    return Compensation(**fitters, region=region, meta=meta)
 
 
 def load_xy_maps(session_path, *, square: float = 10.0, board_scale=(1.0, 1.0), intrinsics=None,
@@ -194,8 +339,6 @@ def load_xy_maps(session_path, *, square: float = 10.0, board_scale=(1.0, 1.0), 
     -------
     (ErrorMap x, ErrorMap y, RigidTransform board -> machine)
     """
-    from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results, process_xy_session, xy_error_maps
-
     session = Session.load(session_path)
     grid = session_grid(session)
     if reprocess or not (Path(session_path) / RESULTS_FILE).is_file():
@@ -251,10 +394,6 @@ def verify_xy(rig, compensation, grid: CircularGrid, session_path, *, cycles: in
     -------
     (ErrorMap x, ErrorMap y, RigidTransform)
     """
-    import shutil
-
-    from pkmcal.workflow.procedures import run_xy_scan
-
     run_xy_scan(rig, session_path, grid, cycles=cycles, directions="alternate", compensation=compensation,
                 resume=resume, progress=progress, kind="xy-verification")
     maps = load_xy_maps(session_path, square=square, board_scale=board_scale, intrinsics=intrinsics,

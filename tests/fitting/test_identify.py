@@ -5,13 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from pkmcal.workflow.calibration import fit_map, region_of
+from pkmcal.workflow.calibration import fit_map, hybrid_compensation, model_compensation, region_of
 from pkmcal.compensation import Compensation
 from pkmcal.errormap import ErrorMap
 from pkmcal.fitting import HybridFitter, ModelFitter, fitter_from_dict, make_fitter
 from pkmcal.fitting.identify import (GEOMETRY_NAMES, PRESETS, DeltaModel, Observation, geometry_vector,
-                                     hybrid_compensation, identify_geometry, identify_observations, model_compensation,
-                                     resolve_free)
+                                     identify_geometry, identify_observations, resolve_free)
 from pkmcal.kinematics import DeltaGeometry
 from pkmcal.sim import ErrorField, OracleCompensation, SimWorld, TableSpec, load_machine_spec
 from pkmcal.workspace import CircularGrid
