@@ -14,6 +14,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from pkmcal.fitting import registry
+
 __all__ = ["Fitter", "NotFittedError", "as_points", "check_fit_inputs", "require_field", "json_float",
            "format_points", "check_range", "check_scheme", "stored_points", "residual_stats", "evaluate_finite",
            "NodeArrayFitter"]
@@ -326,12 +328,11 @@ class Fitter(abc.ABC):
     def from_dict(cls, d: dict) -> "Fitter":
         """Rebuild a fitter from :meth:`to_dict` output.
 
-        On the base class this dispatches on ``d["scheme"]``; subclasses rebuild
+        On the base class this dispatches on ``d["scheme"]`` through the scheme
+        registry (:func:`pkmcal.fitting.registry.from_dict`); subclasses rebuild
         their own schemes.
         """
-        # Imported here because the registry module imports the subclasses.
-        from pkmcal.fitting import fitter_from_dict
-        return fitter_from_dict(d)
+        return registry.from_dict(d)
 
     @property
     @abc.abstractmethod
