@@ -33,7 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pkmcal.fitting import registry
-from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, json_float, require_field
+from pkmcal.fitting.base import Fitter, as_points, check_fit_inputs, check_scheme, json_float, require_field
 from pkmcal.fitting.grid import GridFitter
 from pkmcal.fitting.identify import (DeltaModel, IdentificationResult, Observation, datum_names, geometry_from_dict,
                                      identify_observations, parameter_basis, resolve_free)
@@ -283,10 +283,7 @@ class ModelFitter(Fitter):
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelFitter":
-        where = "model fitter"
-        scheme = require_field(d, "scheme", where)
-        if scheme != cls.name:
-            raise ValueError(f"{where}: expected scheme 'model', got {scheme!r}")
+        where = check_scheme(d, cls.name, "model fitter")
         nominal = geometry_from_dict(require_field(d, "nominal", where), f"{where}, field 'nominal'")
         f = cls(geometry=nominal, direction=d.get("direction", "z"), z=d.get("z", 0.0), free=d.get("free", "full"),
                 exact_inverse=d.get("exact_inverse"), xy_height=d.get("xy_height", "physical"),
@@ -427,10 +424,7 @@ class HybridFitter(Fitter):
 
     @classmethod
     def from_dict(cls, d: dict) -> "HybridFitter":
-        where = "hybrid fitter"
-        scheme = require_field(d, "scheme", where)
-        if scheme != cls.name:
-            raise ValueError(f"{where}: expected scheme 'hybrid', got {scheme!r}")
+        where = check_scheme(d, cls.name, "hybrid fitter")
         model = ModelFitter.from_dict(require_field(d, "model", where))
         f = cls(geometry=model.geometry, direction=model.direction, z=model.z, free=model.free,
                 residual=require_field(d, "residual_scheme", where), residual_options=d.get("residual_options"),
