@@ -27,13 +27,14 @@ import numpy as np
 
 from pkmcal.common.checks import finite_vector, positive
 
-__all__ = ["SheetSpec", "BurnSpec", "MarkSet", "burn_marks", "mark_darkness", "reference_marks"]
+__all__ = ["SheetSpec", "BurnSpec", "MarkSet", "burn_marks", "mark_darkness", "reference_marks", "rotation_matrix"]
 
 N_HARMONICS = 4          # outline harmonics k = 2 .. 5
 N_SPECKLE = 6            # plane waves of the char texture
 
 
-def _rot(deg: float) -> np.ndarray:
+def rotation_matrix(deg: float) -> np.ndarray:
+    """(2, 2) rotation by ``deg`` [deg], counter-clockwise: a sheet's or a scan's in-plane turn."""
     a = np.radians(deg)
     return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
 
@@ -77,12 +78,12 @@ class SheetSpec:
     def sheet_from_machine(self, xy) -> np.ndarray:
         """(N, 2) machine x-y [mm] -> (N, 2) sheet coordinates [mm]."""
         p = np.atleast_2d(np.asarray(xy, dtype=float))[:, :2]
-        return (p - np.asarray(self.offset)) @ _rot(self.rotation) + 0.5 * np.asarray(self.size)
+        return (p - np.asarray(self.offset)) @ rotation_matrix(self.rotation) + 0.5 * np.asarray(self.size)
 
     def machine_from_sheet(self, h) -> np.ndarray:
         """(N, 2) sheet coordinates [mm] -> (N, 2) machine x-y [mm]."""
         q = np.atleast_2d(np.asarray(h, dtype=float)) - 0.5 * np.asarray(self.size)
-        return q @ _rot(self.rotation).T + np.asarray(self.offset)
+        return q @ rotation_matrix(self.rotation).T + np.asarray(self.offset)
 
     def replace(self, **changes) -> "SheetSpec":
         return replace(self, **changes)

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from pkmcal.common.checks import positive
-from pkmcal.sim.engrave import MarkSet, SheetSpec, mark_darkness, reference_marks
+from pkmcal.sim.engrave import MarkSet, SheetSpec, mark_darkness, reference_marks, rotation_matrix
 
 __all__ = ["ScannerSpec", "ScanTruth", "scan_sheet", "reference_target", "scan_reference", "DUST_NONE"]
 
@@ -34,11 +34,6 @@ DUST_NONE = np.zeros((0, 3))
 # The sheet as it lies on the glass, seen in the scan: a quarter turn clockwise.
 # g = QUARTER @ h maps sheet x (machine x) down the image and sheet y to the right.
 QUARTER = np.array([[0.0, 1.0], [1.0, 0.0]])
-
-
-def _rot(deg: float) -> np.ndarray:
-    a = np.radians(deg)
-    return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
 
 
 @dataclass(frozen=True)
@@ -161,7 +156,7 @@ def _placement(sheet: SheetSpec, scanner: ScannerSpec, rng, upside_down: bool, p
     if upside_down:
         M = -M
         c = np.array([sheet.size[1], sheet.size[0]])
-    R = _rot(ang)
+    R = rotation_matrix(ang)
     G = R @ M
     g0 = R @ c + off
     return G, g0, ang + (180.0 if upside_down else 0.0)
