@@ -17,8 +17,8 @@ import numpy as np
 from pkmcal.fitting import registry
 
 __all__ = ["Fitter", "NotFittedError", "as_points", "check_fit_inputs", "require_field", "json_float",
-           "format_points", "check_range", "check_scheme", "stored_points", "residual_stats", "evaluate_finite",
-           "NodeArrayFitter"]
+           "format_points", "check_range", "check_scheme", "stored_points", "points_fields", "residual_stats",
+           "evaluate_finite", "NodeArrayFitter"]
 
 _MAX_NAMED = 5
 """How many offending entries an error message lists before summarising."""
@@ -204,6 +204,24 @@ def stored_points(d: dict, where: str) -> tuple[np.ndarray, np.ndarray]:
     if not (np.isfinite(pts).all() and np.isfinite(vals).all()):
         raise ValueError(f"{where}: 'points' and 'values' must be finite")
     return pts, vals
+
+
+def points_fields(points: np.ndarray, values: np.ndarray) -> dict:
+    """The fields ``"points"`` and ``"values"`` of a stored fitter, as :func:`stored_points` reads them.
+
+    Parameters
+    ----------
+    points : (n, 2) ndarray
+        Fitted x-y positions [mm].
+    values : (n,) ndarray
+        Fitted values [mm].
+
+    Returns
+    -------
+    dict
+        ``{"points": [[x, y], ...], "values": [...]}``, JSON-compatible.
+    """
+    return {"points": points.tolist(), "values": values.tolist()}
 
 
 def residual_stats(residuals: np.ndarray) -> dict:

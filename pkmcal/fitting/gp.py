@@ -28,8 +28,8 @@ from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
-from pkmcal.fitting.base import (Fitter, as_points, check_scheme, evaluate_finite, json_float, require_field,
-                                 residual_stats)
+from pkmcal.fitting.base import (Fitter, as_points, check_scheme, evaluate_finite, json_float, points_fields,
+                                 require_field, residual_stats)
 
 __all__ = ["GaussianProcessFitter", "GP_KERNELS", "farthest_point_subset"]
 
@@ -375,8 +375,7 @@ class GaussianProcessFitter(Fitter):
                                     "noise_std": self.noise_std_, "jitter": self._jitter,
                                     "signal_variance": self._s2, "noise_variance": self._n2,
                                     "jitter_relative": self._jitter_rel}
-            d["points"] = self.points_.tolist()
-            d["values"] = self.values_.tolist()
+            d.update(points_fields(self.points_, self.values_))
             d["result"] = {k: (json_float(v) if isinstance(v, float) else v) for k, v in self.result_.items()}
         return d
 

@@ -57,7 +57,8 @@ from scipy.linalg import blas, eigvalsh_tridiagonal, lapack, solve_banded, solve
 from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
-from pkmcal.fitting.base import Fitter, check_scheme, json_float, require_field, residual_stats, stored_points
+from pkmcal.fitting.base import (Fitter, check_scheme, json_float, points_fields, require_field, residual_stats,
+                                 stored_points)
 
 __all__ = ["RBFFitter", "RBF_KERNELS"]
 
@@ -690,8 +691,7 @@ class RBFFitter(Fitter):
         if self.is_fitted:
             d["fitted_smoothing"] = self.smoothing_
             d["fitted_epsilon"] = self.epsilon_
-            d["points"] = self.points_.tolist()
-            d["values"] = self.values_.tolist()
+            d.update(points_fields(self.points_, self.values_))
             if self.coefficients_ is not None:
                 d["coefficients"] = self.coefficients_.tolist()
                 d["polynomial"] = self.polynomial_.tolist()

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.interpolate import CloughTocher2DInterpolator
 from scipy.spatial import QhullError, cKDTree
 
-from pkmcal.fitting.base import Fitter, check_scheme, stored_points
+from pkmcal.fitting.base import Fitter, check_scheme, points_fields, stored_points
 
 __all__ = ["CloughTocherFitter"]
 
@@ -141,9 +141,7 @@ class CloughTocherFitter(Fitter):
         d = {"scheme": self.name, "fill": self.fill, "tol": self.tol, "maxiter": self.maxiter,
              "points": None, "values": None, "result": None}
         if self.is_fitted:
-            d["points"] = self.points_.tolist()
-            d["values"] = self.values_.tolist()
-            d["result"] = dict(self.result_)
+            d.update(points_fields(self.points_, self.values_), result=dict(self.result_))
         return d
 
     @classmethod

@@ -5,7 +5,7 @@ import pytest
 
 from pkmcal.fitting import make_fitter
 from pkmcal.fitting.base import (Fitter, NodeArrayFitter, NotFittedError, check_range, check_scheme, evaluate_finite,
-                                 format_points, residual_stats, stored_points)
+                                 format_points, points_fields, residual_stats, stored_points)
 from pkmcal.fitting.grid import BicubicGridFitter, BilinearGridFitter, GridFitter
 from pkmcal.fitting.lattice import LATTICE_TOL, infer_spacing, lattice_indices
 from pkmcal.fitting.mesh import KlipperMeshFitter, RRFMeshFitter, bilinear_lookup
@@ -143,6 +143,15 @@ def test_stored_points_checks_shapes_and_finiteness():
         stored_points({"points": [[0, 1]], "values": [np.nan]}, "X")
     with pytest.raises(ValueError, match="X: fields 'points' and 'values' must be numeric"):
         stored_points({"points": [["a", 1]], "values": [1]}, "X")
+
+
+def test_points_fields_is_what_stored_points_reads():
+    pts, vals = np.array([[0.5, -1.0], [2.0, 3.0]]), np.array([1e-3, -2e-3])
+    d = points_fields(pts, vals)
+    assert d == {"points": [[0.5, -1.0], [2.0, 3.0]], "values": [1e-3, -2e-3]}
+    back = stored_points(d, "X")
+    np.testing.assert_array_equal(back[0], pts)
+    np.testing.assert_array_equal(back[1], vals)
 
 
 def test_residual_stats():
