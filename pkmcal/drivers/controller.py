@@ -18,8 +18,21 @@ What the driver guarantees:
   raise :class:`FirmwareError` carrying the firmware's own message verbatim; a
   halt (``Printer halted``, Klipper ``Shutdown``, an M112) leaves the controller
   refusing every further command until it is reconnected;
-- **readings only after a real stop**: :meth:`GcodeController.wait_until_stopped`
-  sends ``M400`` (finish all moves) and returns only on its ``ok``;
+- **every reply paired with its command**: an ``ok`` that arrives before a
+  line is sent answers nothing the driver is waiting for (a duplicate, or a
+  late one) and is discarded; an ``ok`` that carries the line number
+  (Marlin's ``ADVANCED_OK``, ``ok N12 P15 B3``) of an earlier line is
+  discarded too; the count of discarded ones is :attr:`GcodeController.stray_oks`;
+- **readings only after a real stop, at the commanded place**:
+  :meth:`GcodeController.wait_until_stopped` sends ``M400`` (finish all moves)
+  and then ``M114``, and returns only on the *position line* of the ``M114``
+  reply. The firmware runs its commands in order, so that line cannot come
+  before the moves have ended, whatever surplus ``ok`` came before it; and the
+  position it reports must be the last move's target within the resolution of
+  the report, or the wait raises :class:`~pkmcal.drivers.DeviceError`;
+- **line noise**: bytes that are not printable ASCII in front of a reply
+  (``b"\\x00\\xffok"``) are dropped and the reply is read; a line that is all
+  noise is counted in :attr:`GcodeController.garbled_lines` and ignored;
 - **envelope**: every move target is checked against the rig's
   :class:`~pkmcal.drivers.safety.Envelope` *before* anything is written;
 - **emergency stop**: a ``KeyboardInterrupt`` while the driver waits and the
@@ -147,6 +160,17 @@ def _coord(value: float, decimals: int) -> str:
 
 
 _POS_RE = re.compile(r"X:\s*(-?\d+(?:\.\d*)?)\s+Y:\s*(-?\d+(?:\.\d*)?)\s+Z:\s*(-?\d+(?:\.\d*)?)")
+
+
+def _position_and_step(lines) -> tuple[np.ndarray, np.ndarray] | None:
+    """The first position (3,) [mm] in ``lines`` and the step (3,) [mm] of its last shown digits."""
+    for line in lines:
+        m = _POS_RE.search(line)
+        if m:
+            groups = m.groups()
+            step = [10.0 ** -len(g.split(".")[1]) if "." in g else 1.0 for g in groups]
+            return np.array([float(g) for g in groups]), np.array(step)
+    return None
 
 
 def parse_position(lines) -> np.ndarray | None:
@@ -328,11 +352,53 @@ _BUSY_RE = re.compile(r"^(?:echo:\s*)?busy\s*:", re.IGNORECASE)
 _TEMP_RE = re.compile(r"^(?:T\d?|B|C|P|A):\s*-?\d", re.IGNORECASE)
 _KLIPPER_STATE_RE = re.compile(r"^//\s*Klipper state:\s*(.*)$", re.IGNORECASE)
 _UNKNOWN_RE = re.compile(r"unknown command", re.IGNORECASE)
+_OK_LINE_RE = re.compile(r"^N(\d+)\b")       # after "ok": Marlin ADVANCED_OK's "N<line> P<planner> B<buffer>"
+_REPLY_START_RE = re.compile(r"^(?:ok\b|ok:|X:|echo:|busy:|error|!!|//|resend\b|rs\s)", re.IGNORECASE)
 
 
 def _is_ok(s: str) -> bool:
     low = s.lower()
     return low == "ok" or low.startswith("ok ") or low.startswith("ok:") or low.startswith("ok\t")
+
+
+def _after_noise(raw: bytes) -> str | None:
+    """The reply at the end of a line that noise bytes came in front of, or None.
+
+    ``b"\\x00\\xfe~\\x11ok"`` -> ``"ok"``: what follows the last byte that is not
+    printable ASCII, if it starts like a firmware reply (``ok``, ``X:``, ``echo:``,
+    ``busy:``, ``Error``, ``!!``, ``//``, ``Resend``, ``rs``) right after that byte.
+    Anything else (noise inside a reply, a reply that lost its start, a text with
+    a non-ASCII character and a space before ``ok``) is None.
+    """
+    raw = raw.rstrip(b"\r")
+    i = len(raw)
+    while i > 0 and (0x20 <= raw[i - 1] <= 0x7E or raw[i - 1] == 0x09):
+        i -= 1
+    if i == 0:
+        return None            # nothing but printable bytes: not a noise prefix
+    s = raw[i:].decode("ascii").rstrip()
+    return s if _REPLY_START_RE.match(s) else None
+
+
+def _reply_text(raw: bytes) -> tuple[str | None, bool]:
+    """A received line -> (its text or None, whether noise bytes were in it).
+
+    A clean line is its UTF-8 text (Klipper messages may hold non-ASCII text).
+    A line with bytes that do not decode, control characters, or non-ASCII
+    characters right before a reply (noise that happens to be valid UTF-8) gives
+    the reply behind the noise (:func:`_after_noise`), or None when nothing is left.
+    """
+    try:
+        s = raw.decode("utf-8").rstrip("\r")
+    except UnicodeDecodeError:
+        return _after_noise(raw), True
+    if any((ord(c) < 32 and c != "\t") or ord(c) == 127 for c in s):
+        return _after_noise(raw), True
+    if not s.isascii():
+        behind = _after_noise(raw)
+        if behind is not None:
+            return behind, True
+    return s, False
 
 
 def _fmt_point(p) -> str:
@@ -368,11 +434,13 @@ class GcodeMachine:
     Notes
     -----
     A subclass sets ``_where`` (the port or address) and ``_who`` (how messages name the
-    controller), and implements ``_run(command, timeout) -> list[str]`` (send one line, wait for
-    its acknowledgement, return the reply's information lines), ``query_position()``,
-    ``emergency_stop(reason)`` and ``_on_interrupt(command)`` (what an interrupted wait leaves
-    behind). It may override ``_release()`` to free its transport when closed. Its ``connect()``
-    uses ``_call`` and ``_connect_outputs``.
+    controller), and implements ``_run(command, timeout, **kw) -> list[str]`` (send one line, wait
+    for its acknowledgement, return the reply's information lines; ``kw`` are the keywords its own
+    ``_call`` calls pass), ``query_position()``, ``emergency_stop(reason)`` and
+    ``_on_interrupt(command)`` (what an interrupted wait leaves behind). It may override
+    ``_release()`` to free its transport when closed, and ``_confirm_stop()`` to check the end of
+    a stop (see :meth:`wait_until_stopped`). Its ``connect()`` uses ``_call`` and
+    ``_connect_outputs``.
     """
 
     def __init__(self, dialect, envelope: Envelope, timeout: float, move_timeout: float, outputs: dict | None,
@@ -390,6 +458,7 @@ class GcodeMachine:
         self.outputs = parse_outputs(self.dialect, outputs)
         self.output_values: dict[str, float] = {}
         self._position: np.ndarray | None = None
+        self._target: np.ndarray | None = None   # where the last move was sent; None: the firmware's to say
         self._motion_pending = False
         self._fault: str | None = None
         self._closed = False
@@ -398,8 +467,9 @@ class GcodeMachine:
     def home(self) -> None:
         """Run the homing cycle (``G28``), wait for the end of motion, read the position."""
         self._call("G28", motion=True)
-        self.wait_until_stopped()
-        self._position = self.query_position()
+        self._target = None                  # where homing ends is the firmware's to say
+        reported = self._wait_stopped()
+        self._position = reported if reported is not None else self.query_position()
 
     def move_to(self, commanded, *, speed: float | None = None) -> None:
         """Send ``G1 X.. Y.. Z.. F..`` to ``commanded`` (3,) [mm] at ``speed`` [mm/s].
@@ -421,13 +491,39 @@ class GcodeMachine:
                 f"Z{_coord(cmd[2], self.decimals)} F{format_number(f * 60.0, 1)}")
         self._call(line, motion=True)
         self._position = cmd
+        self._target = cmd
 
     def wait_until_stopped(self) -> None:
-        """``M400``: return once every queued move has finished (then dwell ``settle`` s)."""
+        """``M400``: return once every queued move has finished (then dwell ``settle`` s).
+
+        :class:`GcodeController` then confirms the stop with ``M114``: it returns only on the
+        position line of that reply, which the firmware sends after the moves have ended, and
+        only if the position is the last move's target (see :meth:`GcodeController.wait_until_stopped`).
+
+        Raises
+        ------
+        DeviceError
+            No acknowledgement in time, or (serial controllers) the machine stopped elsewhere than
+            the last move was sent.
+        """
+        self._wait_stopped()
+
+    def _wait_stopped(self) -> np.ndarray | None:
+        """``M400``, the ``settle`` dwell and :meth:`_confirm_stop`; the reported position (3,) [mm] or None."""
         self._call("M400", motion=True)
         if self.settle > 0:
             self._call(f"G4 P{int(round(self.settle * 1000))}", motion=True)
+        reported = self._confirm_stop()
         self._motion_pending = False
+        return reported
+
+    def _confirm_stop(self) -> np.ndarray | None:
+        """Check the end of a stop; the position (3,) [mm] the firmware reported, or None (not checked).
+
+        Moonraker needs no check: each HTTP request returns when its G-code has completed, so the
+        answer to ``M400`` cannot be another command's.
+        """
+        return None
 
     def set_output(self, name: str, value: float) -> None:
         """Switch output ``name`` to ``value`` (0 off .. 1 full on)."""
@@ -457,12 +553,12 @@ class GcodeMachine:
         if self._fault is not None:
             raise DeviceError(f"{self._who}: command refused: {self._fault}")
 
-    def _call(self, command: str, *, motion: bool = False) -> list[str]:
+    def _call(self, command: str, *, motion: bool = False, **run_kw) -> list[str]:
         self._check_fault()
         if motion:
             self._motion_pending = True
         try:
-            return self._run(command, self.move_timeout if motion else self.timeout)
+            return self._run(command, self.move_timeout if motion else self.timeout, **run_kw)
         except KeyboardInterrupt:
             if motion or self._motion_pending:
                 self.emergency_stop(reason=f"interrupted by the user while waiting for '{command}'")
@@ -544,6 +640,11 @@ class GcodeController(GcodeMachine):
         Decimals of the coordinates sent [mm] (3: 1 µm).
     settle : float
         Dwell after ``M400`` in :meth:`wait_until_stopped` (``G4``) [s].
+    position_tolerance : float
+        How far [mm] the position reported after a stop may be from the last
+        move's target *beyond* half the last digit of the report (Marlin reports
+        2 decimals, RRF and Klipper 3). 0 by default: these firmwares report the
+        commanded position itself.
     boot_wait : float
         Seconds to wait (discarding the boot messages) before the handshake;
         Marlin boards on USB reset when the port opens (2 s is usual).
@@ -553,16 +654,43 @@ class GcodeController(GcodeMachine):
     The connect sequence is: ``M110 N0`` (with line numbers), ``M115``
     (firmware name, kept in :attr:`firmware`), ``G21``, ``G90``, the RRF
     ``M950`` port creations, every output off, ``M114``.
+
+    Attributes
+    ----------
+    firmware : str or None
+        The firmware's name line from ``M115``.
+    stray_oks : int
+        Surplus ``ok`` lines discarded so far: ones that came while no line was
+        waiting for one, ones whose line number (``ADVANCED_OK``) was an earlier
+        line's, and ones that came before the position line of an ``M114``.
+    garbled_lines : int
+        Lines that held bytes which are not text (noise, a wrong baud rate).
+    log : collections.deque
+        The last 400 lines, ``(">", sent)`` and ``("<", received)``.
+
+    Notes
+    -----
+    How a reply is paired with its command: Marlin, RepRapFirmware and Klipper
+    answer every line with one ``ok``, in order, but a firmware (or a USB link)
+    can send one twice, or late. Before each line is sent, every ``ok`` already
+    received is surplus and dropped. With line numbers, an ``ok`` that names an
+    earlier line (``ADVANCED_OK``) is dropped. What neither rule can see (a
+    duplicate without a line number that arrives after the next line went out)
+    is caught at the next stop: :meth:`wait_until_stopped` ends on the position
+    line of ``M114``, which only the firmware's answer to that ``M114`` holds,
+    so every reading is taken after the real end of the moves.
     """
 
     def __init__(self, transport, *, dialect="marlin", envelope: Envelope, timeout: float = 10.0,
                  move_timeout: float = 120.0, outputs: dict | None = None, line_numbers: bool | None = None,
                  max_resends: int = 3, feed: float = 50.0, decimals: int = 3, settle: float = 0.0,
-                 boot_wait: float = 0.0, connect: bool = True):
+                 position_tolerance: float = 0.0, boot_wait: float = 0.0, connect: bool = True):
         super().__init__(dialect, envelope, timeout, move_timeout, outputs, feed, decimals, settle)
         self.transport = transport
         self.line_numbers = self.dialect.line_numbers if line_numbers is None else bool(line_numbers)
         self.max_resends = whole(max_resends, "max_resends", minimum=0)
+        self.position_tolerance = non_negative(position_tolerance, "position_tolerance", unit="mm",
+                                               hint="added to the resolution of the position after a stop")
         self.boot_wait = float(boot_wait)
         self._where = str(getattr(transport, "port", None) or getattr(transport, "name", None) or transport)
         self._who = f"{self.dialect.label} controller on {self._where}"
@@ -573,6 +701,7 @@ class GcodeController(GcodeMachine):
         self._connected = False
         self.firmware: str | None = None
         self.garbled_lines = 0
+        self.stray_oks = 0
         self.log: deque = deque(maxlen=400)   # (">" sent | "<" received, line) for diagnostics
         try:
             transport.timeout = _POLL
@@ -644,24 +773,61 @@ class GcodeController(GcodeMachine):
 
         Marlin and RRF report the position the queued moves end at: call
         :meth:`wait_until_stopped` first for the position of a stopped machine.
+        An ``ok`` that comes before the position line answers an earlier
+        command and is skipped.
         """
-        info = self._call("M114")
-        p = parse_position(info)
-        if p is None:
-            raise DeviceError(f"{self._who}: could not read a position (X:.. Y:.. Z:..) in the reply to M114: "
-                              f"{info!r}; check the dialect setting")
+        return _position_and_step(self._call("M114", position=True))[0]
+
+    def wait_until_stopped(self) -> None:
+        """``M400`` (and the ``settle`` dwell), then ``M114``: return once the machine stands at the target.
+
+        Returns on the position line of the ``M114`` reply: the firmware runs its
+        commands in order, so that line comes only after ``M400`` has ended, even
+        if a duplicate ``ok`` was taken for the ``M400``'s.
+
+        Raises
+        ------
+        DeviceError
+            No acknowledgement in time; or the position reported differs from the
+            last move's target by more than half the report's last digit plus
+            ``position_tolerance`` (a move lost or changed on the way): the
+            controller then refuses further commands, as its position is unknown.
+        """
+        self._wait_stopped()
+
+    def _confirm_stop(self) -> np.ndarray:
+        p, step = _position_and_step(self._call("M114", motion=True, position=True))
+        target = self._target
+        if target is not None:
+            # half the report's last digit, the float rounding of a 32-bit firmware, and the user's margin
+            allowed = 0.5 * step + 1e-6 * (1.0 + np.abs(target)) + self.position_tolerance
+            off = np.abs(p - target)
+            if np.any(off > allowed):
+                axis = "XYZ"[int(np.argmax(off - allowed))]
+                raise self._fail(
+                    f"after the stop the firmware reports the machine at {_fmt_point(p)} mm, but the last move "
+                    f"went to {_fmt_point(target)} mm ({axis} off by {float(np.max(off)):.4f} mm; its report "
+                    f"allows {float(np.max(allowed)):.4f}): a move was lost or changed on the way, and a reading "
+                    "here would be taken at the wrong place. Close the controller, open it again, home and resume "
+                    "the session (or raise position_tolerance if the firmware reports step-rounded positions)",
+                    fault="the machine stopped elsewhere than it was sent; reconnect and home")
+        else:
+            self._target = p
         return p
 
     def send(self, command: str, *, timeout: float | None = None) -> list[str]:
         """Send one raw G-code line and wait for its ``ok``; returns the reply lines.
 
         For commands the driver has no method for (e.g. ``M503``); moves sent
-        this way are NOT checked against the envelope.
+        this way are NOT checked against the envelope, and the next
+        :meth:`wait_until_stopped` takes the position the firmware reports as the
+        target.
         """
         command = str(command).strip()
         if not command or "\n" in command:
             raise ValueError(f"send() takes one G-code line, got {command!r}")
         self._check_fault()
+        self._target = None      # a raw line may move the machine: the next stop takes the firmware's position
         try:
             return self._run(command, self.timeout if timeout is None else positive(timeout, "timeout", unit="s"))
         except KeyboardInterrupt:
@@ -741,23 +907,46 @@ class GcodeController(GcodeMachine):
             if data:
                 self._buf += data
 
-    @staticmethod
-    def _decode(raw: bytes) -> str | None:
-        try:
-            s = raw.decode("utf-8")
-        except UnicodeDecodeError:
-            return None
-        s = s.rstrip("\r")
-        if any((ord(c) < 32 and c != "\t") or ord(c) == 127 for c in s):
-            return None
-        return s
 
-    def _run(self, command: str, timeout: float) -> list[str]:
+    def _discard_stale(self) -> None:
+        """Drop every ``ok`` received before a line is sent: in ping-pong, it answers nothing.
+
+        Reads only what the transport already holds (``in_waiting``), so it never
+        waits; the other lines are kept for the reply that follows.
+        """
+        while True:
+            try:
+                waiting = int(getattr(self.transport, "in_waiting", 0) or 0)
+            except (OSError, ValueError, TypeError, serial.SerialException):
+                waiting = 0    # a lost port shows in the write or the wait that follows
+            if waiting <= 0:
+                break
+            data = self._read_some()
+            if not data:
+                break
+            self._buf += data
+        if b"\n" not in self._buf:
+            return
+        *lines, tail = bytes(self._buf).split(b"\n")
+        kept = bytearray()
+        for raw in lines:
+            s, noisy = _reply_text(raw)
+            s = (s or "").strip()
+            if _is_ok(s):
+                self.garbled_lines += noisy
+                self.stray_oks += 1
+                self.log.append(("<", s))
+            else:
+                kept += raw + b"\n"
+        self._buf = kept + tail
+
+    def _run(self, command: str, timeout: float, *, position: bool = False) -> list[str]:
         with self._lock:
+            self._discard_stale()
             data = self._frame(command)
             n = self._n - 1
             self._write(data)
-            return self._wait_ok(command, n, timeout)
+            return self._wait_ok(command, n, timeout, position=position)
 
     def _fail(self, message: str, fault: str | None = None) -> DeviceError:
         if fault is not None:
@@ -778,7 +967,12 @@ class GcodeController(GcodeMachine):
         return FirmwareError(f"{self._who}: the firmware answered '{command}' with: {line} -- {what}", line,
                              command=command, halted=halted)
 
-    def _wait_ok(self, command: str, n: int, timeout: float) -> list[str]:
+    def _wait_ok(self, command: str, n: int, timeout: float, *, position: bool = False) -> list[str]:
+        """Wait for the ``ok`` of line ``n``; returns the information lines of the reply.
+
+        ``position``: the reply must hold a position line (``M114``); an ``ok``
+        before it answered an earlier command and is skipped.
+        """
         start = time.monotonic()
         deadline = start + timeout
         cap = start + max(timeout, self.move_timeout)
@@ -787,6 +981,7 @@ class GcodeController(GcodeMachine):
         resend_error: str | None = None
         resends = 0
         swallow = 0
+        skipped = 0
         garbled: bytes | None = None
         while True:
             raw = self._readline(deadline)
@@ -796,16 +991,22 @@ class GcodeController(GcodeMachine):
                     raise self._firmware_error(command, pending_error, halted=False, in_step=False)
                 note = (f"; the last line received was garbled ({garbled[:60]!r}): check the baud rate, the "
                         "cable and interference" if garbled is not None else "")
+                if position and skipped:
+                    raise self._fail(
+                        f"could not read a position (X:.. Y:.. Z:..) in the reply to '{command}' within "
+                        f"{now - start:.3g} s: {skipped} 'ok' came without one{note}; check the dialect setting",
+                        fault=f"'{command}' got no position (timeout), the replies are out of step; reconnect")
                 raise self._fail(
                     f"no reply to '{command}' within {now - start:.3g} s (timeout {timeout:g} s){note}. The "
                     "controller stopped answering: check its power, the cable and the baud rate, then reconnect "
                     "and resume the session",
                     fault=f"'{command}' was never acknowledged (timeout), the replies are out of step; reconnect")
-            s = self._decode(raw)
-            if s is None:
+            s, noisy = _reply_text(raw)    # a reply behind noise bytes is still the reply
+            if noisy:
                 garbled = raw
                 self.garbled_lines += 1
                 self.log.append(("<", repr(raw)))
+            if s is None:
                 continue
             s = s.strip()
             if not s:
@@ -816,6 +1017,16 @@ class GcodeController(GcodeMachine):
                     swallow -= 1
                     continue
                 rest = s[2:].strip(" :\t")
+                echoed = _OK_LINE_RE.match(rest)
+                if self.line_numbers and echoed and int(echoed.group(1)) < n:
+                    self.stray_oks += 1       # the ok of an earlier line, again
+                    continue
+                if (position and pending_error is None and resend_error is None
+                        and _position_and_step(info + [rest]) is None):
+                    self.stray_oks += 1       # an earlier command's ok: the position line is still to come
+                    skipped += 1
+                    info.clear()
+                    continue
                 if rest:
                     info.append(rest)
                 if pending_error is not None or resend_error is not None:

@@ -19,15 +19,18 @@ returned device with ``serial.Serial``) or a TCP socket
 
 Faults are injected on request (:class:`Faults`, or the methods
 :meth:`~EmulatedFirmware.drop_replies`, :meth:`~EmulatedFirmware.garble_next`,
-:meth:`~EmulatedFirmware.noise_next`, :meth:`~EmulatedFirmware.request_resend`,
-:meth:`~EmulatedFirmware.disconnect`, :meth:`~EmulatedFirmware.busy`,
-:meth:`~EmulatedFirmware.fail_next`, :meth:`~EmulatedFirmware.halt`).
+:meth:`~EmulatedFirmware.noise_next`, :meth:`~EmulatedFirmware.noise_bytes_next`,
+:meth:`~EmulatedFirmware.duplicate_ok`, :meth:`~EmulatedFirmware.lose_next`,
+:meth:`~EmulatedFirmware.request_resend`, :meth:`~EmulatedFirmware.disconnect`,
+:meth:`~EmulatedFirmware.busy`, :meth:`~EmulatedFirmware.fail_next`,
+:meth:`~EmulatedFirmware.halt`).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import random
 import re
 import select
 import socket
@@ -55,6 +58,16 @@ class Faults:
 
     drop_replies : the next N commands get no reply at all (executed, reply lost).
     noise_next : a garbage line precedes the reply of the next N commands.
+    noise_bytes : the replies of the next N commands come with bursts of noise
+        bytes (not printable ASCII) glued in front of each line, and a line of
+        noise of its own before them.
+    extra_ok : the replies of the next N commands are followed at once by a second ``ok``.
+    late_ok : the replies of the next N commands are followed by a second ``ok``
+        ``late_ok_delay`` seconds later (it arrives while the host waits for a
+        later command's reply).
+    late_ok_delay : [s]
+    lose_next : the next N commands are acknowledged with ``ok`` but never run
+        (a line lost inside the firmware).
     garble_next : the reply lines (``ok`` included) of the next N commands are corrupted.
     resend_next : the next N numbered lines are rejected as corrupted (resend request).
     disconnect_after : the stream is closed after this many more commands.
@@ -65,6 +78,11 @@ class Faults:
 
     drop_replies: int = 0
     noise_next: int = 0
+    noise_bytes: int = 0
+    extra_ok: int = 0
+    late_ok: int = 0
+    late_ok_delay: float = 0.05
+    lose_next: int = 0
     garble_next: int = 0
     resend_next: int = 0
     disconnect_after: int | None = None
@@ -77,6 +95,8 @@ class Faults:
 class _Reply:
     lines: list = field(default_factory=list)
     delay: float = 0.0          # seconds before the lines go out (busy keep-alives meanwhile)
+    late: list = field(default_factory=list)   # lines sent late_delay seconds after the reply
+    late_delay: float = 0.0
     drop: bool = False
     close_after: bool = False
 
@@ -114,6 +134,11 @@ class EmulatedFirmware:
         Refuse moves before ``G28`` (default: Klipper and RRF yes, Marlin no).
     home_position : (3,) floats
         Position after ``G28`` without a world [mm].
+    advanced_ok : bool
+        Acknowledge like Marlin's ``ADVANCED_OK``: ``ok N<line> P<planner> B<buffer>``
+        (``ok P.. B..`` for a line without a number).
+    seed : int
+        Seed of the noise bytes.
 
     Attributes
     ----------
@@ -131,7 +156,8 @@ class EmulatedFirmware:
 
     def __init__(self, dialect: str = "marlin", world=None, *, faults: Faults | None = None,
                  outputs: dict | None = None, time_scale: float = 0.0, busy_interval: float = 0.1,
-                 require_homing: bool | None = None, home_position=(0.0, 0.0, 100.0)):
+                 require_homing: bool | None = None, home_position=(0.0, 0.0, 100.0), advanced_ok: bool = False,
+                 seed: int = 0):
         self.dialect = get_dialect(dialect)
         self.world = world
         self.faults = faults if faults is not None else Faults()
@@ -139,6 +165,9 @@ class EmulatedFirmware:
         self.busy_interval = float(busy_interval)
         self.require_homing = (self.dialect.name != "marlin") if require_homing is None else bool(require_homing)
         self.home_position = np.asarray(home_position, dtype=float).reshape(3)
+        self.advanced_ok = bool(advanced_ok)
+        self._noise = random.Random(seed)
+        self._line_n: int | None = None          # number of the line being run (None: unnumbered)
         self._specs = parse_outputs(self.dialect, outputs)
         self._by_pin: dict[str, str] = {}
         self._spindle: str | None = None
@@ -191,6 +220,25 @@ class EmulatedFirmware:
         """Put a garbage line before the reply of the next ``n`` commands."""
         with self._lock:
             self.faults.noise_next = int(n)
+
+    def noise_bytes_next(self, n: int = 1) -> None:
+        """Glue bursts of noise bytes in front of the reply lines of the next ``n`` commands."""
+        with self._lock:
+            self.faults.noise_bytes = int(n)
+
+    def duplicate_ok(self, n: int = 1, *, late: float | None = None) -> None:
+        """Send a second ``ok`` after the replies of the next ``n`` commands: at once, or ``late`` s later."""
+        with self._lock:
+            if late is None:
+                self.faults.extra_ok = int(n)
+            else:
+                self.faults.late_ok = int(n)
+                self.faults.late_ok_delay = float(late)
+
+    def lose_next(self, n: int = 1) -> None:
+        """Acknowledge the next ``n`` commands with ``ok`` without running them."""
+        with self._lock:
+            self.faults.lose_next = int(n)
 
     def request_resend(self, n: int = 1) -> None:
         """Reject the next ``n`` numbered lines as corrupted (the firmware asks for them again)."""
@@ -282,16 +330,32 @@ class EmulatedFirmware:
                 msg, f.error_next = f.error_next, None
                 self.commands.append(cmd)
                 reply = _Reply(self._error(msg))
+            elif f.lose_next > 0:
+                f.lose_next -= 1
+                reply = _Reply(["ok"])                   # acknowledged, never run (not in self.commands)
             else:
                 self.commands.append(cmd)
                 lines, delay = self._execute(cmd)
                 reply = _Reply(lines, delay)
+            if self.advanced_ok:
+                ok = f"ok N{self._line_n} P15 B3" if self._line_n is not None else "ok P15 B3"
+                reply.lines = [ok if s == "ok" else s for s in reply.lines]
+            oks = [s for s in reply.lines if s.lower().startswith("ok")][-1:]
+            if f.extra_ok > 0 and oks:
+                f.extra_ok -= 1
+                reply.lines = reply.lines + oks
+            if f.late_ok > 0 and oks:
+                f.late_ok -= 1
+                reply.late, reply.late_delay = oks, f.late_ok_delay
             if f.busy_for > 0:
                 reply.delay += f.busy_for
                 f.busy_for = 0.0
             if f.noise_next > 0:
                 f.noise_next -= 1
                 reply.lines = ["\x8f\xff#%\x01\x9e"] + reply.lines
+            if f.noise_bytes > 0:
+                f.noise_bytes -= 1
+                reply.lines = [self._noise_burst()] + [self._noise_burst() + s for s in reply.lines]
             if f.garble_next > 0:
                 f.garble_next -= 1
                 reply.lines = [_garble(s) for s in reply.lines]
@@ -305,8 +369,17 @@ class EmulatedFirmware:
                     reply.close_after = True
             return reply
 
+    def _noise_burst(self) -> str:
+        """1 to 6 noise characters (sent as the same bytes) that end in one not printable in ASCII."""
+        rng = self._noise
+        printable = "#%&~^|"                     # no letters: noise never spells a reply
+        body = "".join(rng.choice(_NOISE) if rng.random() < 0.7 else rng.choice(printable)
+                       for _ in range(rng.randint(0, 5)))
+        return body + rng.choice(_NOISE)
+
     def _unframe(self, text: str) -> tuple[str, list | None]:
         """Strip and check the line number and checksum: (command, None) or ("", reject lines)."""
+        self._line_n = None
         star = text.rfind("*")
         has_n = text[:1] in "Nn" and len(text) > 1 and text[1].isdigit()
         if self.dialect.name == "klipper":      # Klipper ignores line numbers and checksums
@@ -332,6 +405,7 @@ class EmulatedFirmware:
         if not cmd.upper().startswith("M110") and n != self.last_n + 1:
             return "", self._resend("Line Number is not Last Line Number+1")
         self.last_n = n
+        self._line_n = n
         return cmd, None
 
     def _resend(self, why: str) -> list[str]:
@@ -588,6 +662,10 @@ class EmulatedFirmware:
         return False
 
 
+_NOISE = "".join(chr(c) for c in [*range(0x00, 0x09), 0x0B, 0x0C, *range(0x0E, 0x20), *range(0x7F, 0x100)])
+"""Noise characters: every byte but the printable ASCII ones, tab and the line feed."""
+
+
 def _garble(line: str) -> str:
     """A corrupted copy of a reply line (bytes that do not decode)."""
     return "".join(chr(0x80 | (ord(c) & 0x7F)) if i % 2 == 0 else c for i, c in enumerate(line)) or "\x9f"
@@ -682,6 +760,10 @@ class _Link:
                     continue                   # halted while busy: no reply
             if not reply.drop:
                 self.write_lines(reply.lines)
+                if reply.late:
+                    timer = threading.Timer(reply.late_delay, self.write_lines, [reply.late])
+                    timer.daemon = True
+                    timer.start()
             if reply.close_after:
                 self.close()
                 return

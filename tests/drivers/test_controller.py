@@ -101,6 +101,24 @@ def m114_rule(position_line, extra=None):
     return rule
 
 
+def tracking_rule(position_format, home=(0.0, 0.0, 0.0)):
+    """A rule of a firmware that goes where it is sent: M114 reports the last G1 target (after G28: home)."""
+    at = list(home)
+
+    def rule(cmd):
+        words = cmd.split()
+        if words[0] == "G28":
+            at[:] = home
+        elif words[0] == "G1":
+            for w in words[1:]:
+                if w[0] in "XYZ":
+                    at["XYZ".index(w[0])] = float(w[1:])
+        elif cmd == "M114":
+            return position_format.format(*at) + "\nok\n"
+        return "ok\n"
+    return rule
+
+
 @pytest.fixture
 def emulated():
     """make(dialect, ...) -> (firmware, controller, port name) over a pseudo-terminal or a socket."""
@@ -145,7 +163,7 @@ def test_checksum_of_the_handshake_line_computed_by_hand():
 
 
 def test_marlin_connect_move_wait_home_and_outputs_exact_bytes():
-    port = ScriptedPort(m114_rule("X:0.00 Y:0.00 Z:100.00 E:0.00 Count X:0 Y:0 Z:0"))
+    port = ScriptedPort(tracking_rule("X:{:.2f} Y:{:.2f} Z:{:.2f} E:0.00 Count X:0 Y:0 Z:0", home=(0, 0, 100)))
     ctrl = GcodeController(port, dialect="marlin", envelope=ENVELOPE, outputs=OUTPUTS["marlin"])
     connect = [b"N0 M110 N0*125", framed(1, "M115"), framed(2, "G21"), framed(3, "G90"),
                framed(4, "M42 P4 S0"), framed(5, "M42 P5 S0"), framed(6, "M114")]
@@ -162,7 +180,8 @@ def test_marlin_connect_move_wait_home_and_outputs_exact_bytes():
     ctrl.set_output("leds", 0.0)
     expected = [framed(7, "G28"), framed(8, "M400"), framed(9, "M114"),
                 framed(10, "G1 X10.000 Y-20.500 Z30.000 F600"), framed(11, "G1 X1.235 Y0.000 Z5.000 F3000"),
-                framed(12, "M400"), framed(13, "M42 P4 S255"), framed(14, "M42 P5 S128"), framed(15, "M42 P5 S0")]
+                framed(12, "M400"), framed(13, "M114"),    # the stop is confirmed at the target
+                framed(14, "M42 P4 S255"), framed(15, "M42 P5 S128"), framed(16, "M42 P5 S0")]
     assert bytes(port.written) == b"".join(line + b"\n" for line in expected)
     np.testing.assert_array_equal(ctrl.position, [1.235, 0.0, 5.0])
 
@@ -182,7 +201,7 @@ def test_reprap_creates_ports_with_m950_and_switches_0_to_1():
 
 
 def test_klipper_has_no_line_numbers_and_uses_set_pin():
-    port = ScriptedPort(m114_rule("X:0.000 Y:0.000 Z:0.000 E:0.000"))
+    port = ScriptedPort(tracking_rule("X:{:.3f} Y:{:.3f} Z:{:.3f} E:0.000"))
     ctrl = GcodeController(port, dialect="klipper", envelope=ENVELOPE, outputs={"laser": "laser", "leds": "M3"},
                            settle=0.25)
     port.written.clear()
@@ -191,8 +210,8 @@ def test_klipper_has_no_line_numbers_and_uses_set_pin():
     ctrl.set_output("laser", 1)
     ctrl.set_output("leds", 0.5)
     ctrl.set_output("leds", 0)
-    assert bytes(port.written) == (b"G1 X0.000 Y0.000 Z10.000 F3000\nM400\nG4 P250\nSET_PIN PIN=laser VALUE=1\n"
-                                   b"M3 S127.5\nM5\n")
+    assert bytes(port.written) == (b"G1 X0.000 Y0.000 Z10.000 F3000\nM400\nG4 P250\nM114\n"
+                                   b"SET_PIN PIN=laser VALUE=1\nM3 S127.5\nM5\n")
 
 
 def test_a_loopback_that_only_echoes_times_out_with_the_exact_line_echoed():
@@ -359,7 +378,7 @@ def test_resend_request_resends_the_same_line(emulated, dialect):
     assert fw.received[-3:] == [line, line, line]
     assert fw.commands.count("G1 X10.000 Y20.000 Z30.000 F600") == 1
     ctrl.wait_until_stopped()           # the extra 'ok's were matched: the next command is in step
-    assert fw.received[-1] == framed(n + 1, "M400")
+    assert fw.received[-2:] == [framed(n + 1, "M400"), framed(n + 2, "M114")]
 
 
 def test_too_many_resends_raise(emulated):
@@ -379,7 +398,7 @@ def test_disconnect_on_a_pty_names_the_port(emulated):
 
 def test_disconnect_after_n_commands_on_a_socket(emulated):
     fw, ctrl, name = emulated("marlin", via="socket")
-    fw.disconnect(after=2)
+    fw.disconnect(after=3)               # G1, M400 and the M114 that confirms the stop
     ctrl.move_to([1, 2, 3])
     ctrl.wait_until_stopped()
     with pytest.raises(DeviceError, match=re.escape(name) + ".*lost the connection.*reconnect"):

@@ -179,6 +179,46 @@ def test_fault_injection_counts_down():
     assert run(fw, line(1, "G21")) == ["ok"]
 
 
+@pytest.mark.parametrize("dialect", ["marlin", "reprap", "klipper"])
+def test_surplus_ok_noise_bytes_and_lost_line_faults(dialect):
+    fw = EmulatedFirmware(dialect, require_homing=False)
+    fw.duplicate_ok(1)
+    assert fw.process("G21").lines == ["ok", "ok"]
+    assert fw.process("M114").lines[-1:] == ["ok"] and len(fw.process("G21").lines) == 1
+    fw.duplicate_ok(2, late=0.25)
+    r = fw.process("M114")
+    assert r.lines[-1] == "ok" and r.late == ["ok"] and r.late_delay == 0.25
+    assert fw.process("G21").late == ["ok"] and fw.process("G21").late == []
+    fw.noise_bytes_next(1)
+    r = fw.process("M114").lines
+    assert len(r) == 3 and r[1].endswith(run(EmulatedFirmware(dialect), "M114")[0]) and r[2].endswith("ok") and r[2] != "ok"
+    assert all(0x20 <= ord(line[-1]) <= 0x7E or line is r[0] for line in r)
+    assert not (0x20 <= ord(r[0][-1]) <= 0x7E)      # a line of noise alone ends in a noise byte
+    assert all(len(line.encode("latin-1")) == len(line) for line in r)   # one byte a character
+    fw.lose_next(1)
+    assert fw.process("G1 X5 Y5 Z5").lines == ["ok"]
+    np.testing.assert_allclose(fw.position, [0, 0, 0])            # acknowledged, not run
+    assert "G1 X5 Y5 Z5" not in fw.commands
+    fw.process("G1 X5 Y5 Z5")
+    np.testing.assert_allclose(fw.position, [5, 5, 5])
+
+
+def test_noise_bytes_are_seeded():
+    a, b = EmulatedFirmware("marlin", seed=3), EmulatedFirmware("marlin", seed=3)
+    a.noise_bytes_next(5)
+    b.noise_bytes_next(5)
+    assert [a.process("G21").lines for _ in range(5)] == [b.process("G21").lines for _ in range(5)]
+
+
+def test_advanced_ok_names_the_line():
+    fw = EmulatedFirmware("marlin", advanced_ok=True)
+    assert run(fw, line(1, "G21")) == ["ok N1 P15 B3"]
+    assert run(fw, line(2, "M114")) == ["X:0.00 Y:0.00 Z:0.00 E:0.00 Count X:0 Y:0 Z:0", "ok N2 P15 B3"]
+    assert run(fw, "G90") == ["ok P15 B3"]                       # a line without a number
+    fw.duplicate_ok(1)
+    assert run(fw, line(3, "G21")) == ["ok N3 P15 B3", "ok N3 P15 B3"]
+
+
 @pytest.mark.parametrize("dialect, first, after", [
     ("marlin", ["Error:Printer halted. kill() called!"], []),
     ("klipper", ["!! MCU 'mcu' shutdown: Timer too close", "// Klipper state: Shutdown"],
