@@ -12,6 +12,25 @@ cable when the computer asks for it. The usual dialogue, 9600 baud 8N1::
 Converters differ, so the request, the reply pattern, the unit and the sign
 are settings of :class:`DigimaticIndicator`.
 
+Where the unit of a reading comes from:
+
+- the **Digimatic frame** itself, when the converter forwards it: the 13
+  nibbles the indicator clocks out, sent as 13 hexadecimal characters
+  (``FFFF001234530`` is +12.345 mm; spaces between them are allowed): ``d1-d4`` all ``F``, ``d5`` the
+  sign (0 ``+``, 8 ``-``), ``d6-d11`` six BCD digits (most significant first),
+  ``d12`` the decimal point position (0 to 5 digits after it), ``d13`` the
+  unit flag (0 mm, 1 inch; 2-4 mm and 5-7 inch with a GO/NG result). The
+  driver recognises such a reply whatever ``reply_pattern`` says, and reads its
+  unit from the flag, never from the count of decimals;
+- a ``reply_pattern`` with a named group ``unit`` (``mm``/``m``/``0`` or
+  ``in``/``inch``/``i``/``"``/``1``), for converters that print the unit;
+- otherwise the ``unit`` setting. Mitutoyo's ASCII reply ``01A+00012.345``
+  carries no unit (``0`` code, ``1`` channel, ``A`` measurement item, the sign
+  and the number with its decimal point): there the count of decimals is the
+  only trace of the indicator's unit (a 0.001 mm indicator shows 3 decimals in
+  mm, 5 in inch), which ``check_decimals`` compares with ``unit`` and
+  ``resolution``.
+
 :class:`EmulatedDigimatic` plays the converter on a pseudo-terminal or a local
 TCP socket, answering with the spindle compression of a
 :class:`pkmcal.sim.SimWorld` (or any function), with injectable faults (no
@@ -40,12 +59,106 @@ from pkmcal.common.checks import positive, whole
 from pkmcal.drivers.base import DeviceError, IndicatorError
 
 __all__ = ["DigimaticIndicator", "EmulatedDigimatic", "DIGIMATIC_FAULTS", "DEFAULT_REPLY_PATTERN",
-           "open_serial"]
+           "open_serial", "parse_digimatic_frame", "digimatic_frame", "FRAME_UNITS", "REPLY_FORMATS"]
 
 DEFAULT_REPLY_PATTERN = r"^01A([+-])(\d+\.\d+)\r?$"
 """Reply of the Mitutoyo-style converters: ``01A`` + sign + digits with a decimal point."""
 
 INCH = 25.4  # mm per inch
+
+FRAME_UNITS = {0: "mm", 1: "inch", 2: "mm", 3: "mm", 4: "mm", 5: "inch", 6: "inch", 7: "inch"}
+"""The unit flag ``d13`` of a Digimatic frame: 0 mm, 1 inch; instruments with a tolerance
+judgement send 2/3/4 (mm: +NG, GO, -NG) and 5/6/7 (inch: +NG, GO, -NG)."""
+
+_FRAME_LIKE = re.compile(r"[Ff]{4}[0-9A-Fa-f]*|[0-9A-Fa-f]{13}")
+_UNIT_WORDS = {"mm": "mm", "m": "mm", "0": "mm", "in": "inch", "inch": "inch", "i": "inch", '"': "inch", "1": "inch"}
+
+
+def parse_digimatic_frame(frame: str) -> tuple[float, str, int]:
+    """The reading of a Digimatic frame: (value, unit, decimals).
+
+    Parameters
+    ----------
+    frame : str
+        The 13 nibbles ``d1 .. d13`` as hexadecimal characters, e.g.
+        ``"FFFF001234530"`` (spaces between nibbles are ignored): ``FFFF``,
+        the sign (0 ``+``, 8 ``-``), six BCD digits, the
+        decimal point position (digits after the point, 0 to 5), the unit flag
+        (:data:`FRAME_UNITS`).
+
+    Returns
+    -------
+    value : float
+        The reading in the frame's unit: ``sign * int(d6..d11) * 10**-d12``.
+    unit : {"mm", "inch"}
+        From the unit flag ``d13``.
+    decimals : int
+        ``d12``.
+
+    Raises
+    ------
+    ValueError
+        The frame is malformed; the message names the nibble and what it must be.
+
+    Examples
+    --------
+    >>> parse_digimatic_frame("FFFF001234530")
+    (12.345, 'mm', 3)
+    >>> parse_digimatic_frame("FFFF800048631")
+    (-0.486, 'inch', 3)
+    """
+    f = "".join(str(frame).split()).upper()
+    if len(f) != 13 or any(c not in "0123456789ABCDEF" for c in f):
+        raise ValueError(f"a Digimatic frame is 13 hexadecimal nibbles (FFFF, sign, 6 digits, decimal point, unit); "
+                         f"{f!r} has {len(f)} characters" + ("" if all(c in "0123456789ABCDEF" for c in f)
+                                                             else " and some that are not hexadecimal"))
+    if f[:4] != "FFFF":
+        raise ValueError(f"nibbles d1-d4 of a Digimatic frame are FFFF, got {f[:4]!r}")
+    if f[4] not in "08":
+        raise ValueError(f"nibble d5 (the sign) must be 0 (+) or 8 (-), got {f[4]!r}")
+    bad = [f"d{6 + i}={c!r}" for i, c in enumerate(f[5:11]) if c not in "0123456789"]
+    if bad:
+        raise ValueError(f"nibbles d6-d11 (the digits) must be 0 to 9, got {', '.join(bad)}")
+    point = int(f[11], 16)
+    if point > 5:
+        raise ValueError(f"nibble d12 (the decimal point position) must be 0 to 5, got {f[11]!r}")
+    flag = int(f[12], 16)
+    if flag not in FRAME_UNITS:
+        raise ValueError(f"nibble d13 (the unit) must be 0 (mm) or 1 (inch) (2-7 with a GO/NG result), got {f[12]!r}")
+    value = int(f[5:11]) / 10 ** point
+    return (-value if f[4] == "8" else value) + 0.0, FRAME_UNITS[flag], point
+
+
+def digimatic_frame(value: float, decimals: int = 3, unit: str = "mm") -> str:
+    """The Digimatic frame (13 hexadecimal characters) of a reading shown with ``decimals`` decimals.
+
+    Parameters
+    ----------
+    value : float
+        In ``unit`` [mm or inch]; must fit six digits at ``decimals``.
+    decimals : int
+        0 to 5: the decimal point position ``d12``.
+    unit : {"mm", "inch"}
+
+    Raises
+    ------
+    ValueError
+        ``decimals``, ``unit`` or the size of ``value`` out of the frame's range.
+
+    Examples
+    --------
+    >>> digimatic_frame(-0.486, 3, "inch")
+    'FFFF800048631'
+    """
+    whole(decimals, "decimals", "Digimatic frame", minimum=0, maximum=5)
+    if unit not in ("mm", "inch"):
+        raise ValueError(f"Digimatic frame: unit must be 'mm' or 'inch', got {unit!r}")
+    value = float(value)
+    count = round(abs(value) * 10 ** int(decimals)) if math.isfinite(value) else math.inf
+    if count > 999_999:
+        raise ValueError(f"Digimatic frame: {value!r} does not fit six digits with {decimals} decimals")
+    sign = "8" if value < 0 and count else "0"
+    return f"FFFF{sign}{count:06d}{int(decimals)}{0 if unit == 'mm' else 1}"
 
 try:  # a pty or USB adapter that went away fails tcdrain/tcflush with termios.error, not an OSError
     import termios
@@ -96,9 +209,13 @@ class DigimaticIndicator:
         Regular expression a good reply (terminator stripped of ``\\n``, the
         ``\\r`` kept) must match. Its groups give the value: named groups
         ``sign`` and ``value``, or two groups (sign, digits), or one group (a
-        signed number).
+        signed number); a named group ``unit`` gives the reply's own unit
+        (``mm``, ``m``, ``0`` / ``in``, ``inch``, ``i``, ``"``, ``1``). A reply
+        that is a Digimatic frame (13 hexadecimal nibbles, ``FFFF...``) is read
+        as one whatever the pattern, with the unit of its flag.
     unit : {"mm", "inch"}
-        Unit of the number the converter sends; inch replies are converted to mm.
+        Unit of the numbers of replies that do not say theirs (Mitutoyo's
+        ``01A`` format); inch readings are converted to mm.
     sign : {+1, -1}
         -1 flips the reading, for an indicator mounted or counting the other way
         (the reading must *grow* as the spindle is pushed in).
@@ -111,9 +228,11 @@ class DigimaticIndicator:
     travel, resolution : float
         Spindle stroke and display step [mm] (the ID-110M: 12.7 and 0.001).
     check_decimals : bool
-        Refuse a reply whose number of decimals does not fit ``unit`` and
-        ``resolution`` (3 for 0.001 mm in mm mode, 5 in inch mode): this is how
-        an indicator switched to the other unit is caught.
+        Refuse a reply without a unit of its own whose number of decimals does
+        not fit ``unit`` and ``resolution`` (3 for 0.001 mm in mm mode, 5 in
+        inch mode): this is how an indicator switched to the other unit is
+        caught when the converter does not say the unit. A reply that says its
+        unit (a frame, a ``unit`` group) is converted by that unit instead.
     port : str, optional
         Name of the port for messages (default: the transport's ``port`` or ``repr``).
 
@@ -305,6 +424,14 @@ class DigimaticIndicator:
                 f"{line!r}): the indicator is off, asleep, or its cable is not in the converter")
         m = self._pattern.search(line.rstrip(b"\n").decode("ascii", "replace"))
         text = body.decode("ascii", "replace").strip()
+        frame = "".join(text.split())
+        if m is None and _FRAME_LIKE.fullmatch(frame):
+            try:
+                value, unit, _ = parse_digimatic_frame(frame)
+            except ValueError as exc:
+                raise _Garbled(f"reply {line!r} is not a valid Digimatic frame: {exc} (a converter that forwards "
+                               "the frame, with noise on the line or a wrong baud rate)") from None
+            return self.sign * (value * INCH if unit == "inch" else value)
         if m is None and (text.startswith("91") or text[:1] in ("E", "e")):
             raise IndicatorError(
                 f"Digimatic indicator on {self.port}: the converter answered with the error {line!r} (no data "
@@ -326,6 +453,13 @@ class DigimaticIndicator:
             raise _Garbled(f"reply {line!r}: {sgn or ''}{digits!r} is not a number") from None
         if not math.isfinite(value):
             raise _Garbled(f"reply {line!r}: {value} is not a finite number")
+        said = m.group("unit") if "unit" in names else None
+        if said is not None:
+            unit = _UNIT_WORDS.get(said.strip().lower())
+            if unit is None:
+                raise _Garbled(f"reply {line!r}: its unit {said!r} is neither mm (mm, m, 0) nor inch (in, inch, i, "
+                               "\", 1); check reply_pattern's group 'unit'")
+            return self.sign * (value * INCH if unit == "inch" else value)
         if self.check_decimals:
             shown = digits.split(".")[1] if "." in digits else ""
             if len(shown) != self.decimals:
@@ -354,6 +488,11 @@ class _Garbled(Exception):
 
 # ======================================================================== emulator
 
+REPLY_FORMATS = ("01A", "frame")
+"""What :class:`EmulatedDigimatic` answers: ``"01A"`` Mitutoyo's ASCII reply (``01A+00012.345\\r``,
+no unit in it), ``"frame"`` the 13-nibble Digimatic frame in hexadecimal (``FFFF001234530\\r``,
+unit flag last)."""
+
 DIGIMATIC_FAULTS = ("silent", "empty", "garbled", "error", "partial", "disconnect", "inch")
 """Faults :class:`EmulatedDigimatic` can play, one per request:
 
@@ -363,7 +502,8 @@ DIGIMATIC_FAULTS = ("silent", "empty", "garbled", "error", "partial", "disconnec
 ``error``       the converter's error code (``91 1\\r``: no data / out of range);
 ``partial``     the first half of a reply, no line end (the driver times out and shows it);
 ``disconnect``  the connection is dropped (a socket client may connect again; a pty is gone);
-``inch``        the reading in inch format (an indicator switched to inch).
+``inch``        the reading in inch (an indicator switched to inch): 5 decimals, and the
+                inch flag in a frame.
 """
 
 
@@ -390,6 +530,8 @@ class EmulatedDigimatic:
         The request it answers.
     error_reply : bytes
         What the ``error`` fault sends.
+    reply_format : {"01A", "frame"}
+        How readings are sent (:data:`REPLY_FORMATS`).
 
     Attributes
     ----------
@@ -403,7 +545,11 @@ class EmulatedDigimatic:
 
     def __init__(self, world=None, *, faults: Mapping[int, str] | Sequence[str | None] | None = None,
                  value: float = 5.0, rng: np.random.Generator | None = None, request: bytes = b"1\r",
-                 error_reply: bytes = b"91 1\r"):
+                 error_reply: bytes = b"91 1\r", reply_format: str = "01A"):
+        if reply_format not in REPLY_FORMATS:
+            raise ValueError(f"EmulatedDigimatic: reply_format must be one of {', '.join(REPLY_FORMATS)}, "
+                             f"got {reply_format!r}")
+        self.reply_format = reply_format
         self.world = None
         self.value_fn: Callable[[], float] | None = None
         if world is None:
@@ -475,9 +621,13 @@ class EmulatedDigimatic:
         if fault == "error":
             return self.error_reply
         v = self.reading()
-        if fault == "inch":
+        if self.reply_format == "frame":
+            good = (digimatic_frame(v / INCH, 5, "inch") if fault == "inch" else digimatic_frame(v, 3)) + "\r"
+            good = good.encode("ascii")
+        elif fault == "inch":
             return f"01A{'-' if v < 0 else '+'}{abs(v) / INCH:09.5f}\r".encode("ascii")
-        good = f"01A{'-' if v < 0 else '+'}{abs(v):09.3f}\r".encode("ascii")
+        else:
+            good = f"01A{'-' if v < 0 else '+'}{abs(v):09.3f}\r".encode("ascii")
         if fault == "garbled":
             return good[:4] + b"\xfe?" + good[6:]
         if fault == "partial":
