@@ -3,9 +3,10 @@
 A *session* is a folder holding the raw record of one measurement run:
 
 ``metadata.json``
-    What the run is (``kind``, ``columns``, ``identity``), free ``info``, and
-    timestamps. Always replaced atomically, so it is either the old or the new
-    version, never half of one.
+    What the run is (``kind``, ``columns``, ``identity``), the setup it was
+    measured with (``fingerprint``), the columns that tell its records apart
+    (``key``), free ``info``, and timestamps. Always replaced atomically, so it
+    is either the old or the new version, never half of one.
 ``records.csv``
     One line per reading, appended and ``os.fsync``'ed as each reading is
     taken. It is never rewritten, only appended to (and, on resume, cut back
@@ -27,6 +28,31 @@ which readings are already on disk::
             if (point, cycle) not in done:
                 s.append({"point": point, "cycle": cycle, "z": measure(point)})
         s.finish()
+
+What a resume checks
+--------------------
+A session holds one measurement, so a resume must continue the same one:
+
+- ``kind``, ``columns`` and ``identity`` (the plan: grid, cycles, settings,
+  compensation) must equal the stored ones;
+- ``fingerprint`` (the setup: machine, rig, tool, versions) must equal the
+  stored one, or the resume is refused with the first differing field named,
+  e.g. ``fingerprint.machine_spec.true.tower_radius``. A session written before
+  fingerprints were stored has none: it resumes on its identity alone, as it
+  always did, and from that resume on it holds the fingerprint given then
+  (``info.fingerprint_since`` says when), which later resumes must match;
+- no two records may hold the same ``key`` (a record without a key is its own
+  key: no line may repeat another). A repeated record is refused on load and
+  on resume, naming the file and both line numbers, and the file is left as it
+  is.
+
+Files named in records
+----------------------
+A record may name a file of the session (an x-y scan's images), as a path
+relative to the session folder. :func:`session_file` is the only way to turn
+it into a path: an absolute path, a ``..`` or a symbolic link that leaves the
+folder is refused, naming the line, so a records file cannot make pkmcal open
+a file elsewhere.
 
 Values in ``records.csv``
 -------------------------
@@ -73,6 +99,11 @@ __all__ = [
     "SessionExistsError",
     "SessionMismatchError",
     "CorruptRecordsError",
+    "DuplicateRecordError",
+    "OutsideSessionError",
+    "session_file",
+    "record_line",
+    "pkmcal_version",
     "FORMAT",
     "VERSION",
 ]
@@ -165,6 +196,39 @@ class CorruptRecordsError(SessionError):
         self.line = line
 
 
+class DuplicateRecordError(CorruptRecordsError):
+    """records.csv holds the same record twice (the file is left untouched).
+
+    Attributes
+    ----------
+    line : int
+        1-based line number of the repeated line (the header is line 1).
+    first_line : int
+        1-based line number of the earlier line it repeats.
+    """
+
+    def __init__(self, message: str, *, path, line: int, first_line: int):
+        super().__init__(message, path=path, line=line)
+        self.first_line = first_line
+
+
+class OutsideSessionError(SessionError):
+    """A record names a file outside its session folder (nothing was opened).
+
+    Attributes
+    ----------
+    line : int or None
+        1-based line number of the record in records.csv, when known.
+    name : str
+        The path as the record gives it.
+    """
+
+    def __init__(self, message: str, *, path, line: int | None, name: str):
+        super().__init__(message, path=path)
+        self.line = line
+        self.name = name
+
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -172,7 +236,8 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
 
-def _pkmcal_version() -> str:
+def pkmcal_version() -> str:
+    """The installed pkmcal's version (``"unknown"`` when it runs from a tree that is not installed)."""
     try:
         return importlib.metadata.version("pkmcal")
     except importlib.metadata.PackageNotFoundError:
@@ -334,18 +399,40 @@ class _Scanner:
 
     Keeps the raw field strings of every good line and, per column, the class
     of values seen so far, which is what lets a garbled last line be told from
-    a good one.
+    a good one; and the line of every record key seen, which is what tells a
+    repeated record.
     """
 
-    def __init__(self, file: Path, columns: list[str]):
+    def __init__(self, file: Path, columns: list[str], key: list[str] | None = None):
         self.file = file
         self.columns = columns
         self.rows: list[list[str]] = []
         self.classes: list[set[str]] = [set() for _ in columns]
         self.end = 0          # byte offset just past the last good line
         self.next_line = 2    # 1-based number of the next line to read (header is 1)
+        self.key = None if key is None else list(key)
+        self._key_idx = None if key is None else [columns.index(c) for c in key]
+        self.lines: dict[tuple, int] = {}   # record key -> line number
+
+    def record_key(self, fields: list[str]) -> tuple:
+        """The key of a record: its key columns' values, or, without a key, its whole text."""
+        if self._key_idx is None:
+            return tuple(fields)
+        return tuple(_parse_value(fields[i]) for i in self._key_idx)
+
+    def describe_key(self, key: tuple) -> str:
+        if self.key is None:
+            return ""
+        return " (" + ", ".join(f"{c} = {_show(v)}" for c, v in zip(self.key, key)) + ")"
+
+    def repeated(self, fields: list[str]) -> int | None:
+        """Line number of an earlier record with the key of ``fields``, or None."""
+        return self.lines.get(self.record_key(fields))
 
     def add(self, fields: list[str]) -> None:
+        """Take a good line as the next record (line ``next_line``)."""
+        self.lines.setdefault(self.record_key(fields), self.next_line)
+        self.next_line += 1
         self.rows.append(fields)
         for cls, text in zip(self.classes, fields):
             cls.add(_field_class(text))
@@ -393,10 +480,24 @@ class _Scanner:
                     f"so it cannot be a reading cut short by a crash; the file was not "
                     f"modified. Inspect it and repair it by hand.",
                     path=self.file, line=line_no)
+            first = self.repeated(fields)
+            if first is not None:
+                raise self.duplicate(fields, line_no, first)
             self.add(fields)
             self.end = offset + start + len(raw) + 1
-            self.next_line += 1
         return None
+
+    def duplicate(self, fields: list[str], line: int, first: int) -> DuplicateRecordError:
+        if self.key is None:
+            what = f"line {line} repeats line {first} exactly"
+        else:
+            what = (f"lines {first} and {line} hold the same record"
+                    f"{self.describe_key(self.record_key(fields))}")
+        return DuplicateRecordError(
+            f"{self.file}: {what}; a session holds each reading once, so one of them was "
+            f"copied in by hand or by a tool. The file was not modified: delete the line "
+            f"that does not belong (or restore the file from a backup), then load the "
+            f"session again.", path=self.file, line=line, first_line=first)
 
 
 def _read_header(file: Path, data: bytes, columns: list[str]) -> tuple[int, bool]:
@@ -410,6 +511,83 @@ def _read_header(file: Path, data: bytes, columns: list[str]) -> tuple[int, bool
             f"{file}: line 1 (header) is {shown!r}, expected the columns {columns}",
             path=file, line=1)
     return (len(data), True) if nl < 0 else (nl + 1, False)
+
+
+# --------------------------------------------------------------------------- files named in records
+
+
+def record_line(index: int) -> int:
+    """The line of records.csv that holds row ``index`` of :meth:`Session.records` (header: line 1).
+
+    >>> record_line(0)
+    2
+    """
+    return int(index) + 2
+
+
+def session_file(folder, name, *, line: int | None = None, column: str | None = None) -> Path:
+    """The path of a file that a record of the session in ``folder`` names, checked to stay inside it.
+
+    Parameters
+    ----------
+    folder : str or os.PathLike
+        The session folder.
+    name : str
+        The path as the record gives it, relative to ``folder`` with ``/``
+        between its parts (``images/c00/p00012_laser.png``).
+    line : int, optional
+        The record's line in records.csv (:func:`record_line`), named in the error.
+    column : str, optional
+        The column that holds ``name``, named in the error.
+
+    Returns
+    -------
+    pathlib.Path
+        ``folder / name``. Nothing is opened.
+
+    Raises
+    ------
+    OutsideSessionError
+        ``name`` is empty, absolute, holds a backslash, a NUL or a ``..`` part,
+        or leads out of ``folder`` through a symbolic link.
+
+    Examples
+    --------
+    >>> session_file("s", "images/c00/p00000_laser.png").as_posix()
+    's/images/c00/p00000_laser.png'
+    >>> session_file("s", "../x.png", line=7, column="laser_png")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    pkmcal.session.OutsideSessionError: s/records.csv: line 7, column 'laser_png': ...
+    """
+    folder = Path(folder)
+    text = name if isinstance(name, str) else ""
+    parts = text.split("/")
+    if not isinstance(name, str) or not name:
+        why = f"{_show(name)} is not a file name"
+    elif "\0" in text or "\\" in text:
+        why = "it holds a NUL or a backslash"
+    elif text.startswith("/") or (len(text) > 1 and text[1] == ":"):
+        why = "it is an absolute path"
+    elif ".." in parts:
+        why = "it climbs out of the folder with '..'"
+    else:
+        target = folder / text
+        try:
+            inside = target.resolve().is_relative_to(folder.resolve())
+        except (OSError, RuntimeError):  # a symlink loop
+            inside = False
+        if inside:
+            return target
+        why = "a symbolic link leads it out of the folder"
+    where = ", ".join(x for x in (f"line {line}" if line is not None else "",
+                                  f"column {column!r}" if column else "") if x)
+    raise OutsideSessionError(
+        f"{folder / RECORDS_NAME}: {where + ': ' if where else ''}the record names the file "
+        f"{_show(name)}, which is not inside the session folder ({why}); a record may name only "
+        f"files of its session, as paths relative to it such as images/c00/p00000_laser.png. "
+        f"Nothing was opened: correct the record, or take that stop again in a new session.",
+        path=folder / RECORDS_NAME, line=line, name=text)
 
 
 # --------------------------------------------------------------------------- lock
@@ -592,6 +770,22 @@ def _check_columns(columns) -> list[str]:
     return columns
 
 
+def _check_key(key, columns: list[str]) -> list[str] | None:
+    if key is None:
+        return None
+    if isinstance(key, str) or not isinstance(key, Iterable):
+        raise TypeError(f"key must be a list of column names, got {key!r}")
+    key = list(key)
+    if not key:
+        raise ValueError("key must name at least one column (or be None: the whole record is its key)")
+    unknown = [c for c in key if c not in columns]
+    if unknown:
+        raise ValueError(f"key columns {unknown} are not columns of the session (columns are {columns})")
+    if len(set(key)) != len(key):
+        raise ValueError(f"key names a column twice: {key}")
+    return key
+
+
 def _read_metadata(folder: Path) -> dict:
     file = folder / METADATA_NAME
     try:
@@ -627,6 +821,14 @@ def _read_metadata(folder: Path) -> dict:
     if not isinstance(meta.get("info", {}), dict):
         raise SessionError(f"{file}: field 'info' is {_show(meta['info'])}, expected an object",
                            path=file)
+    key = meta.get("key")
+    if key is not None and not (isinstance(key, list) and key and len(set(map(str, key))) == len(key)
+                                and all(isinstance(c, str) and c in meta["columns"] for c in key)):
+        raise SessionError(f"{file}: field 'key' is {_show(key)}, expected a list of distinct column "
+                           f"names out of 'columns' {meta['columns']}", path=file)
+    if not isinstance(meta.get("fingerprint", {}), (dict, type(None))):
+        raise SessionError(f"{file}: field 'fingerprint' is {_show(meta['fingerprint'])}, expected an "
+                           f"object", path=file)
     meta.setdefault("info", {})
     return meta
 
@@ -664,7 +866,8 @@ class Session:
 
     @classmethod
     def open(cls, path, *, kind: str, columns: list[str], identity: dict,
-             info: dict | None = None, resume: bool = False) -> "Session":
+             info: dict | None = None, resume: bool = False, fingerprint: dict | None = None,
+             key: list[str] | None = None) -> "Session":
         """Create a session, or continue one that stopped part-way.
 
         Parameters
@@ -685,6 +888,17 @@ class Session:
         resume : bool
             Continue the session already in ``path``. With ``resume=True`` an
             absent or empty folder simply starts a new session.
+        fingerprint : dict, optional
+            JSON-able description of the setup that defines the measurement
+            (machine, rig, tool, versions). On resume it must equal the stored
+            one; see "What a resume checks" in the module docstring for a
+            session that has none.
+        key : list of str, optional
+            Columns that tell the records apart, e.g. ``["phase", "cycle",
+            "seq"]``: no two records may hold the same values in them. Without
+            a key no record may repeat another line for line. Stored in the
+            metadata; on resume it must equal the stored one (a session that
+            stored none takes it on).
 
         Returns
         -------
@@ -696,10 +910,13 @@ class Session:
         SessionExistsError
             ``path`` already holds a session and ``resume`` is False.
         SessionMismatchError
-            On resume, ``kind``, ``columns`` or ``identity`` differ from the
-            stored ones.
+            On resume, ``kind``, ``columns``, ``identity``, ``fingerprint`` or
+            ``key`` differ from the stored ones.
         CorruptRecordsError
             On resume, records.csv has a bad line that is not its last line.
+        DuplicateRecordError
+            On resume, two lines of records.csv hold the same record (the
+            file is left as it is).
         SessionError
             ``path`` is not a session (and not empty), the metadata is
             unreadable, or another process has the session open.
@@ -718,10 +935,16 @@ class Session:
         if not isinstance(kind, str) or not kind:
             raise ValueError(f"kind must be a non-empty string, got {kind!r}")
         columns = _check_columns(columns)
+        key = _check_key(key, columns)
         if not isinstance(identity, Mapping):
             raise TypeError(f"identity must be a dict, got {type(identity).__name__}")
         identity = _json_normalise(dict(identity), "identity")
         info = _json_normalise(dict(info or {}), "info")
+        if fingerprint is not None:
+            if not isinstance(fingerprint, Mapping):
+                raise TypeError(f"fingerprint must be a dict, got {type(fingerprint).__name__}")
+            fingerprint = _json_normalise(dict(fingerprint), "fingerprint")
+        setup = {"identity": identity, "info": info, "fingerprint": fingerprint, "key": key}
 
         if folder.exists() and not folder.is_dir():
             raise SessionError(f"{folder}: exists and is not a folder", path=folder)
@@ -739,11 +962,11 @@ class Session:
             if (folder / METADATA_NAME).exists():
                 if not resume:
                     raise cls._exists(folder)
-                session = cls._resume(folder, kind, columns, identity, info, lock)
+                session = cls._resume(folder, kind, columns, lock, **setup)
             else:
                 if _foreign_entries(folder):
                     raise cls._not_a_session(folder)
-                session = cls._create(folder, kind, columns, identity, info, lock)
+                session = cls._create(folder, kind, columns, lock, **setup)
         except BaseException:
             lock.release()
             raise
@@ -776,7 +999,7 @@ class Session:
             path=folder, count=count)
 
     @classmethod
-    def _create(cls, folder, kind, columns, identity, info, lock) -> "Session":
+    def _create(cls, folder, kind, columns, lock, *, identity, info, fingerprint, key) -> "Session":
         now = _now()
         meta = {
             "format": FORMAT,
@@ -784,8 +1007,10 @@ class Session:
             "kind": kind,
             "columns": columns,
             "identity": identity,
+            **({} if fingerprint is None else {"fingerprint": fingerprint}),
+            **({} if key is None else {"key": key}),
             "info": info,
-            "pkmcal": _pkmcal_version(),
+            "pkmcal": pkmcal_version(),
             "created": now,
             "updated": now,
             "finished": None,
@@ -795,13 +1020,13 @@ class Session:
         cls._write_metadata_file(folder, meta)
         records = folder / RECORDS_NAME
         _atomic_write(records, _csv_line(columns))
-        scanner = _Scanner(records, columns)
+        scanner = _Scanner(records, columns, key)
         scanner.end = records.stat().st_size
         fd = os.open(records, os.O_WRONLY | os.O_APPEND)
         return cls(folder, meta, scanner, writable=True, fd=fd, lock=lock)
 
     @classmethod
-    def _resume(cls, folder, kind, columns, identity, info, lock) -> "Session":
+    def _resume(cls, folder, kind, columns, lock, *, identity, info, fingerprint, key) -> "Session":
         meta = _read_metadata(folder)
         for field, disk, req in (("kind", meta["kind"], kind),
                                  ("columns", meta["columns"], columns)):
@@ -810,9 +1035,24 @@ class Session:
         diff = _first_difference(meta["identity"], identity, "identity")
         if diff:
             raise cls._mismatch(folder, *diff)
+        stored = meta.get("fingerprint")
+        if stored is not None:
+            diff = _first_difference(stored, _MISSING if fingerprint is None else fingerprint, "fingerprint")
+            if diff:
+                raise cls._mismatch(folder, *diff)
+        elif fingerprint is not None:
+            # Written before fingerprints were stored: resumed on its identity, as it always
+            # was; the setup of this resume is what later resumes are held to.
+            meta["fingerprint"] = fingerprint
+            info = {**info, "fingerprint_since": _now()}
+        if meta.get("key") is not None and key is not None and meta["key"] != key:
+            raise cls._mismatch(folder, "key", meta["key"], key)
+        key = meta.get("key") or key
+        if key is not None:
+            meta["key"] = key
 
         records = folder / RECORDS_NAME
-        scanner = _Scanner(records, columns)
+        scanner = _Scanner(records, columns, key)
         torn_bytes = 0
         data = records.read_bytes() if records.exists() else b""
         if not data:
@@ -854,11 +1094,18 @@ class Session:
 
     @staticmethod
     def _mismatch(folder, field, disk, req) -> SessionMismatchError:
+        if field.startswith("fingerprint"):
+            message = (f"{folder}: cannot resume, the session was measured with another setup: "
+                       f"{field}: on disk {_show(disk)}, requested {_show(req)}. Resume it with the "
+                       f"setup it was measured with (the original machine file, rig file, tool and "
+                       f"pkmcal version), or choose a new session folder for this setup")
+        else:
+            message = (f"{folder}: cannot resume, the session was made for another "
+                       f"{'grid/plan' if field.startswith('identity') else 'record layout'}: "
+                       f"{field}: on disk {_show(disk)}, requested {_show(req)}; "
+                       f"choose a new folder for the new plan")
         return SessionMismatchError(
-            f"{folder}: cannot resume, the session was made for another "
-            f"{'grid/plan' if field.startswith('identity') else 'record layout'}: "
-            f"{field}: on disk {_show(disk)}, requested {_show(req)}; "
-            f"choose a new folder for the new plan",
+            message,
             path=folder, field=field,
             on_disk=None if disk is _MISSING else disk,
             requested=None if req is _MISSING else req)
@@ -878,13 +1125,17 @@ class Session:
             fsync_dir(folder)
 
     @classmethod
-    def load(cls, path) -> "Session":
+    def load(cls, path, *, key: list[str] | None = None) -> "Session":
         """Open an existing session read-only, e.g. for analysis.
 
         Parameters
         ----------
         path : str or os.PathLike
             Session folder.
+        key : list of str, optional
+            The columns that tell the records apart, for a session whose
+            metadata stores none (written before keys were stored); the
+            stored key, when there is one, is used instead.
 
         Returns
         -------
@@ -900,6 +1151,8 @@ class Session:
             No session in ``path`` or unreadable metadata.
         CorruptRecordsError
             records.csv has a bad line that is not its last line.
+        DuplicateRecordError
+            Two lines of records.csv hold the same record.
 
         Notes
         -----
@@ -911,7 +1164,9 @@ class Session:
             raise SessionError(f"{folder}: no {METADATA_NAME}, not a pkmcal session",
                                path=folder)
         meta = _read_metadata(folder)
-        scanner = _Scanner(folder / RECORDS_NAME, list(meta["columns"]))
+        columns = list(meta["columns"])
+        key = meta.get("key") or _check_key(key, columns)
+        scanner = _Scanner(folder / RECORDS_NAME, columns, key)
         session = cls(folder, meta, scanner, writable=False)
         session._refresh()
         return session
@@ -928,7 +1183,7 @@ class Session:
                 size = os.fstat(f.fileno()).st_size
                 if size < self._scanner.end:
                     # Not the file we read before: start over.
-                    self._scanner = _Scanner(file, columns)
+                    self._scanner = _Scanner(file, columns, self._scanner.key)
                 if self._scanner.end == 0:
                     data = f.read()
                     if not data:
@@ -949,6 +1204,18 @@ class Session:
     def path(self) -> Path:
         """pathlib.Path: the session folder."""
         return self._folder
+
+    @property
+    def key(self) -> list[str] | None:
+        """list of str or None: the columns that tell the records apart (None: the whole record)."""
+        return None if self._scanner.key is None else list(self._scanner.key)
+
+    def file(self, name, *, line: int | None = None, column: str | None = None) -> Path:
+        """The session's file that a record names, refused if it lies outside the folder.
+
+        Parameters and errors as :func:`session_file`, with this session's folder.
+        """
+        return session_file(self._folder, name, line=line, column=column)
 
     @property
     def columns(self) -> list[str]:
@@ -1014,7 +1281,8 @@ class Session:
             all look like ints is ``int64``; one whose fields all look like
             numbers (or are empty, which becomes NaN) is ``float64`` with the
             exact values appended; any other column holds the strings as
-            written (``object``).
+            written (``object``). Row ``i`` is line ``i + 2`` of records.csv
+            (:func:`record_line`).
         """
 
         self._refresh()
@@ -1085,7 +1353,6 @@ class Session:
         for r in rows:
             self._scanner.add(r)
         self._scanner.end += len(data)
-        self._scanner.next_line += len(rows)
         self._dirty = True
 
     def append(self, row: Mapping[str, Any]) -> None:
@@ -1102,14 +1369,16 @@ class Session:
         KeyError
             A column has no value in ``row``.
         ValueError
-            ``row`` has keys that are not columns, or a string holds a line break.
+            ``row`` has keys that are not columns, a string holds a line
+            break, or the record repeats one already in the session (its key,
+            or, without a key, every field).
         TypeError
             A value of an unsupported type (including bool).
         SessionError
             The session is read-only, closed or finished.
         """
         self._check_writable()
-        self._write_lines([self._format_row(row)])
+        self._write_lines(self._check_new([self._format_row(row)]))
 
     def append_many(self, rows: Iterable[Mapping[str, Any]]) -> None:
         """Write several records with a single fsync.
@@ -1124,9 +1393,24 @@ class Session:
             As for :meth:`append`.
         """
         self._check_writable()
-        lines = [self._format_row(r) for r in rows]
+        lines = self._check_new([self._format_row(r) for r in rows])
         if lines:
             self._write_lines(lines)
+
+    def _check_new(self, lines: list[list[str]]) -> list[list[str]]:
+        """Refuse records that repeat one on disk or one before them in ``lines``."""
+        batch: dict[tuple, int] = {}
+        for k, fields in enumerate(lines):
+            line = self._scanner.next_line + k
+            key = self._scanner.record_key(fields)
+            first = self._scanner.lines.get(key, batch.get(key))
+            if first is not None:
+                what = (f"its key{self._scanner.describe_key(key)} is that of line {first}"
+                        if self._scanner.key is not None else f"it repeats line {first} exactly")
+                raise ValueError(f"{self._scanner.file}: the record for line {line} was not written: "
+                                 f"{what}; a session holds each reading once")
+            batch[key] = line
+        return lines
 
     @staticmethod
     def _write_metadata_file(folder: Path, meta: dict) -> None:

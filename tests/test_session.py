@@ -12,13 +12,19 @@ import textwrap
 import numpy as np
 import pytest
 
+from hypothesis import HealthCheck, given, settings, strategies as st
+
 from pkmcal import session as session_mod
 from pkmcal.session import (
     CorruptRecordsError,
+    DuplicateRecordError,
+    OutsideSessionError,
     Session,
     SessionError,
     SessionExistsError,
     SessionMismatchError,
+    record_line,
+    session_file,
 )
 
 COLUMNS = ["point", "cycle", "x", "z", "note"]
@@ -501,3 +507,227 @@ def test_stale_lock_is_taken_over(tmp_path, existing):
         s.append(_row(9))
     assert not (path / "session.lock").exists()
     assert Session.load(path).count == (4 if existing else 1)
+
+
+# ----------------------------------------------------------------------------- repeated records (issue 12, item 4)
+
+
+def _lines(path):
+    return (path / "records.csv").read_bytes().split(b"\n")
+
+
+def _insert_line(path, at: int, data: bytes):
+    """Put ``data`` in records.csv as line ``at`` (1-based, header = 1), shifting the rest down."""
+    lines = _lines(path)[:-1]
+    lines.insert(at - 1, data)
+    (path / "records.csv").write_bytes(b"\n".join(lines) + b"\n")
+
+
+@pytest.mark.parametrize("key", [None, ["point", "cycle"]])
+@pytest.mark.parametrize("copied, at", [(2, 3), (2, 7), (4, 5), (6, 7), (3, 2)])
+def test_a_copied_line_is_refused_on_load_and_resume_naming_both_lines(tmp_path, key, copied, at):
+    path = tmp_path / "s"
+    with _open(path, key=key) as s:
+        s.append_many([_row(i) for i in range(5)])
+    _insert_line(path, at, _lines(path)[copied - 1])
+    first, repeat = min(copied + (at <= copied), at), max(copied + (at <= copied), at)
+    before = (path / "records.csv").read_bytes()
+    for attempt in (lambda: Session.load(path), lambda: _open(path, resume=True, key=key),
+                    lambda: Session.load(path, key=["point"])):
+        with pytest.raises(DuplicateRecordError) as err:
+            attempt()
+        msg = str(err.value)
+        assert (err.value.first_line, err.value.line) == (first, repeat)
+        assert str(path / "records.csv") in msg and f"{first}" in msg and f"{repeat}" in msg
+        assert "not modified" in msg
+        assert isinstance(err.value, CorruptRecordsError)
+    assert (path / "records.csv").read_bytes() == before
+    assert not (path / "records.torn").exists() and not (path / "session.lock").exists()
+
+
+def test_two_records_with_one_key_are_refused_even_if_their_values_differ(tmp_path):
+    path = tmp_path / "s"
+    with _open(path, key=["point", "cycle"]) as s:
+        s.append_many([_row(i) for i in range(3)])
+    # the same stop measured twice (another z), its key written as another number form
+    _insert_line(path, 5, b"+1,01,0.5,9.0,ok")
+    before = (path / "records.csv").read_bytes()
+    with pytest.raises(DuplicateRecordError, match=r"lines 3 and 5 hold the same record \(point = 1, cycle = 1\)"):
+        Session.load(path)
+    with pytest.raises(DuplicateRecordError):
+        _open(path, resume=True)
+    assert (path / "records.csv").read_bytes() == before
+
+
+def test_append_refuses_a_repeated_record_and_writes_nothing(tmp_path):
+    path = tmp_path / "s"
+    with _open(path, key=["point", "cycle"]) as s:
+        s.append(_row(0))
+        before = (path / "records.csv").read_bytes()
+        with pytest.raises(ValueError, match=r"line 3 was not written: its key \(point = 0, cycle = 0\) is that "
+                                             r"of line 2"):
+            s.append(_row(0, z=5.0))
+        with pytest.raises(ValueError, match="line 4 was not written"):
+            s.append_many([_row(1), _row(1, z=2.0)])   # repeated inside the batch
+        assert (path / "records.csv").read_bytes() == before
+        s.append(_row(1))
+    with _open(tmp_path / "plain") as s:
+        s.append(_row(0))
+        with pytest.raises(ValueError, match="repeats line 2 exactly"):
+            s.append(_row(0))
+        s.append(_row(0, z=1.0))                        # another reading of the same point is fine
+    assert Session.load(tmp_path / "plain").count == 2
+
+
+def test_key_is_stored_checked_on_resume_and_taken_on_by_a_session_without_one(tmp_path):
+    path = tmp_path / "s"
+    with _open(path, key=["point", "cycle"]) as s:
+        s.append(_row(0))
+    assert json.loads((path / "metadata.json").read_text())["key"] == ["point", "cycle"]
+    with pytest.raises(SessionMismatchError, match=r"key: on disk \[\"point\", \"cycle\"\], requested \[\"point\"\]"):
+        _open(path, resume=True, key=["point"])
+    with _open(path, resume=True) as s:                 # no key given: the stored one holds
+        assert s.key == ["point", "cycle"]
+        with pytest.raises(ValueError, match="is that of line 2"):
+            s.append(_row(0, z=3.0))
+    old = tmp_path / "old"
+    _write_session(old)                                  # written without a key
+    with _open(old, resume=True, key=["point"]) as s:
+        assert s.key == ["point"]
+    assert Session.load(old).key == ["point"]
+    with pytest.raises(ValueError, match="not columns"):
+        _open(tmp_path / "bad", key=["nope"])
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(n=st.integers(2, 12), data=st.data())
+def test_any_repeated_record_anywhere_is_found(tmp_path_factory, n, data):
+    """Property: whichever line is copied to wherever, load names the two lines and leaves the file."""
+    path = tmp_path_factory.mktemp("dup") / "s"
+    key = data.draw(st.sampled_from([None, ["point"]]))
+    with _open(path, key=key) as s:
+        s.append_many([_row(i, note=data.draw(st.sampled_from(["ok", "a,b", 'q"q']))) for i in range(n)])
+    copied = data.draw(st.integers(2, n + 1))
+    at = data.draw(st.integers(2, n + 2))
+    _insert_line(path, at, _lines(path)[copied - 1])
+    before = (path / "records.csv").read_bytes()
+    with pytest.raises(DuplicateRecordError) as err:
+        Session.load(path).records()
+    moved = copied + (at <= copied)
+    assert (err.value.first_line, err.value.line) == (min(moved, at), max(moved, at))
+    assert (path / "records.csv").read_bytes() == before
+
+
+# ----------------------------------------------------------------------------- fingerprint (issue 12, item 2)
+
+FINGERPRINT = {"machine_spec": {"name": "paper_like", "true": {"tower_radius": 176.23, "rod_length": [348.49, 1, 2]}},
+               "seed": 2053, "rig": None, "tool": {"indicator": {"travel": 12.7, "resolution": 0.001}},
+               "versions": {"pkmcal": "0.1.0"}}
+
+
+def _changed(path_, value):
+    fp = json.loads(json.dumps(FINGERPRINT))
+    node = fp
+    for k in path_[:-1]:
+        node = node[k]
+    node[path_[-1]] = value
+    return fp
+
+
+@pytest.mark.parametrize("where, value, shown", [
+    (("machine_spec", "true", "tower_radius"), 180.0, "fingerprint.machine_spec.true.tower_radius: on disk 176.23, "
+                                                       "requested 180.0"),
+    (("machine_spec", "true", "rod_length"), [348.49, 1, 3], r"fingerprint.machine_spec.true.rod_length\[2\]"),
+    (("seed",), 7, "fingerprint.seed: on disk 2053, requested 7"),
+    (("rig",), {"envelope": {"radius": 135.0}}, "fingerprint.rig: on disk null"),
+    (("tool", "indicator", "travel"), 25.4, "fingerprint.tool.indicator.travel"),
+    (("versions", "pkmcal"), "0.2.0", r'fingerprint.versions.pkmcal: on disk "0.1.0", requested "0.2.0"'),
+    (("versions", "numpy"), "2.0", "fingerprint.versions.numpy: on disk missing"),
+])
+def test_resume_with_another_setup_is_refused_naming_the_field(tmp_path, where, value, shown):
+    path = tmp_path / "s"
+    with _open(path, fingerprint=FINGERPRINT) as s:
+        s.append(_row(0))
+    before = {n: (path / n).read_bytes() for n in ("metadata.json", "records.csv")}
+    with pytest.raises(SessionMismatchError, match=shown) as err:
+        _open(path, resume=True, fingerprint=_changed(where, value))
+    assert err.value.field.startswith("fingerprint.")
+    msg = str(err.value)
+    assert str(path) in msg and "original machine file" in msg and "new session folder" in msg
+    assert {n: (path / n).read_bytes() for n in before} == before
+    with pytest.raises(SessionMismatchError, match="fingerprint: on disk .*requested missing"):
+        _open(path, resume=True)                         # a writer that gives none cannot be checked
+    with _open(path, resume=True, fingerprint=json.loads(json.dumps(FINGERPRINT))) as s:
+        s.append(_row(1))
+    assert Session.load(path).metadata["fingerprint"] == FINGERPRINT
+
+
+def test_a_session_without_a_fingerprint_resumes_and_keeps_the_one_given_then(tmp_path):
+    path = tmp_path / "old"
+    _write_session(path)                                 # as written before fingerprints were stored
+    assert "fingerprint" not in Session.load(path).metadata
+    with _open(path, resume=True, fingerprint=FINGERPRINT) as s:
+        s.append(_row(5))
+    meta = Session.load(path).metadata
+    assert meta["fingerprint"] == FINGERPRINT and meta["info"]["fingerprint_since"]
+    with pytest.raises(SessionMismatchError, match="fingerprint.seed"):
+        _open(path, resume=True, fingerprint=_changed(("seed",), 1))
+    other = tmp_path / "old2"
+    _write_session(other)
+    _open(other, resume=True).close()                    # and without one, as before
+    assert "fingerprint" not in Session.load(other).metadata
+
+
+# ----------------------------------------------------------------------------- files named in records (item 14)
+
+@pytest.mark.parametrize("name, why", [
+    ("../x.png", "'..'"), ("images/../../x.png", "'..'"), ("..", "'..'"), ("/etc/passwd", "absolute"),
+    ("//server/share/x.png", "absolute"), ("C:/x.png", "absolute"), ("images\\..\\..\\x.png", "backslash"),
+    ("images/x\0.png", "NUL"), ("", "not a file name"), (None, "not a file name"), (12, "not a file name"),
+])
+def test_a_record_naming_a_file_outside_the_session_is_refused(tmp_path, name, why):
+    path = tmp_path / "s"
+    _write_session(path)
+    with pytest.raises(OutsideSessionError, match=why) as err:
+        session_file(path, name, line=4, column="laser_png")
+    msg = str(err.value)
+    assert msg.startswith(f"{path / 'records.csv'}: line 4, column 'laser_png': ")
+    assert "Nothing was opened" in msg and err.value.line == 4
+    with pytest.raises(OutsideSessionError):
+        Session.load(path).file(name)
+
+
+def test_a_symbolic_link_out_of_the_session_is_refused(tmp_path):
+    path = tmp_path / "s"
+    _write_session(path)
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / "x.png").write_bytes(b"x")
+    (path / "images").symlink_to(outside, target_is_directory=True)
+    (path / "loop").symlink_to(path / "loop")
+    for name in ("images/x.png", "loop/x.png"):
+        with pytest.raises(OutsideSessionError, match="symbolic link|not inside"):
+            session_file(path, name)
+    (path / "inner").mkdir()
+    (path / "alias").symlink_to(path / "inner", target_is_directory=True)
+    assert session_file(path, "alias/y.png") == path / "alias" / "y.png"   # a link that stays inside is fine
+    assert session_file(path, "./images2/c00/p.png") == path / "images2" / "c00" / "p.png"
+    assert record_line(0) == 2 and record_line(9) == 11
+
+
+_SEGMENTS = st.sampled_from(["images", "c00", "p00001_laser.png", "..", ".", "", "a..b", "...", "x"])
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(parts=st.lists(_SEGMENTS, min_size=1, max_size=6), lead=st.sampled_from(["", "/"]))
+def test_a_name_is_either_refused_or_inside_the_session(tmp_path, parts, lead):
+    """Property: session_file never returns a path that resolves outside the folder."""
+    path = tmp_path / "s"
+    path.mkdir(exist_ok=True)
+    name = lead + "/".join(parts)
+    try:
+        got = session_file(path, name)
+    except OutsideSessionError:
+        assert name.startswith("/") or ".." in parts or not name
+        return
+    assert got.resolve().is_relative_to(path.resolve())
