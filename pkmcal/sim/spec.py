@@ -20,6 +20,19 @@ A researcher describes a machine in a file::
 
 and loads it with :func:`load_machine_spec` or ``pkmcal demo --machine my_delta.toml``.
 Every field, its unit and its default are listed in ``SCHEMA`` below.
+
+A machine that cannot work is refused on load, naming the field to change, rather than
+failing later in a scan: for the nominal and the true geometry alike, over the whole
+workspace base (the circle of ``workspace.radius`` in the table plane),
+
+- every rod must reach it and be longer than the distance it spans: it must rise at least
+  :data:`MIN_ROD_RISE` degrees from the effector to its carriage, not lie flat;
+- the carriages must fix the effector: the three rods must not be (nearly) parallel or in
+  one plane, as they are when towers stand at the same angle or the rods hang straight down
+  (:data:`MIN_ROD_SPREAD`), and no rod may stand at right angles to its tower;
+- a tower is tilted less than 90 degrees from vertical;
+
+and the true machine must follow the controller's commands there and at the homing position.
 """
 
 from __future__ import annotations
@@ -42,8 +55,16 @@ from pkmcal.workspace import PAPER_RADIUS
 
 __all__ = [
     "MachineSpec", "MachineSpecError", "MotionModel", "TableSpec", "IndicatorSpec",
-    "load_machine_spec", "machine_spec_from_dict", "preset_names", "SCHEMA",
+    "load_machine_spec", "machine_spec_from_dict", "preset_names", "SCHEMA", "MIN_ROD_RISE", "MIN_ROD_SPREAD",
 ]
+
+MIN_ROD_RISE = 5.0
+"""Smallest rise of a rod from the effector to its carriage [deg] anywhere on the workspace base: a rod
+flatter than this is hardly longer than the distance it spans (a delta's rods rise 30 to 80 degrees)."""
+
+MIN_ROD_SPREAD = 0.01
+"""Smallest volume spanned by the three unit rod vectors (the absolute determinant of the (3, 3) matrix of
+the rod directions) [-]: near 0 the carriages no longer fix the effector (0.56 for ``paper_like``)."""
 
 
 class MachineSpecError(ValueError):
@@ -300,7 +321,8 @@ def machine_spec_from_dict(data: dict, source: str = "<dict>") -> MachineSpec:
         table=table, indicator=indicator,
         workspace_radius=float(ws.get("radius", PAPER_RADIUS)),
         z_min=float(ws.get("z_min", -5.0)), z_max=float(ws.get("z_max", 300.0)),
-        seed=int(data.get("seed", 0)),
+        seed=whole(data.get("seed", 0), "field 'seed'", source, minimum=0, strict=True,
+                   hint="the seed of the simulated noise", error=MachineSpecError),
     )
     if spec.z_min >= spec.z_max:
         raise MachineSpecError(f"{source}: field 'workspace.z_min' ({spec.z_min}) must be below "
@@ -310,22 +332,127 @@ def machine_spec_from_dict(data: dict, source: str = "<dict>") -> MachineSpec:
     if not 0 < spec.indicator.preload < spec.indicator.travel:
         raise MachineSpecError(f"{source}: field 'indicator.preload' ({spec.indicator.preload} mm) must lie "
                                f"within the indicator travel (0, {spec.indicator.travel}) mm")
-    _check_reachable(spec, source)
+    _check_geometry(spec, source)
     return spec
 
 
-def _check_reachable(spec: MachineSpec, source: str):
-
+def _workspace_base(radius: float) -> np.ndarray:
+    """(145, 3) points [mm] covering the workspace base: its centre and rings at half and full radius, z = 0."""
     a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
-    ring = np.column_stack([spec.workspace_radius * np.cos(a), spec.workspace_radius * np.sin(a), np.zeros_like(a)])
+    rings = [np.column_stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)]) for r in (radius / 2, radius)]
+    return np.vstack([np.zeros((1, 3))] + rings)
+
+
+def _check_geometry(spec: MachineSpec, source: str) -> None:
+    """Refuse a machine that cannot work over its workspace base, naming the field (see the module docstring)."""
+    base = _workspace_base(spec.workspace_radius)
     for label, geom in (("nominal", spec.nominal), ("true", spec.true)):
-        try:
-            geom.carriages_from_position(ring)
-        except UnreachableError as exc:
-            raise MachineSpecError(
-                f"{source}: workspace.radius {spec.workspace_radius} mm does not fit the {label} geometry "
-                f"(tower_radius {geom.tower_radius}, rod_length {geom.rod_length}): {exc}. "
-                "Use a smaller radius or longer rods.") from None
+        _check_one_geometry(geom, label, base, spec.workspace_radius, source)
+    park = np.array([[0.0, 0.0, min(spec.z_max, 100.0)]])   # where homing leaves the simulated machine
+    commands = np.vstack([base, park])
+    try:
+        spec.true.position_from_carriages(spec.nominal.carriages_from_position(commands))
+    except UnreachableError as exc:
+        differ = [k for k, v in spec.true.to_dict().items() if v != spec.nominal.to_dict()[k]]
+        raise MachineSpecError(
+            f"{source}: the true geometry cannot follow the controller's commands: the carriage positions that "
+            f"the nominal geometry commands leave the true rods no effector position ({exc}; the homing position "
+            f"is the last point). The fields of [true] that differ from [nominal] ("
+            f"{', '.join('true.' + k for k in differ) or 'none'}) describe another machine than the controller's: "
+            "bring them closer to [nominal].") from None
+
+
+def _check_one_geometry(geom: DeltaGeometry, label: str, base: np.ndarray, radius: float, source: str) -> None:
+    towers = "ABC"
+    for name in ("tower_tilt_radial", "tower_tilt_tangential"):
+        tilts = getattr(geom, name)
+        for tower, tilt in zip(towers, tilts):
+            if not -90.0 < tilt < 90.0:
+                raise MachineSpecError(
+                    f"{source}: field '{label}.{name}' {list(tilts)}: tower {tower} is tilted {tilt} degrees from "
+                    "vertical, where it lies flat or upside down; a tower's tilt lies between -90 and 90 degrees "
+                    "(a real one is within a degree of vertical)")
+    try:
+        q = geom.carriages_from_position(base)
+    except UnreachableError as exc:
+        raise MachineSpecError(
+            f"{source}: field 'workspace.radius' {radius} mm does not fit the {label} geometry (tower_radius "
+            f"{geom.tower_radius}, rod_length {list(geom.rod_length)}): {exc}. Use a smaller radius, or longer "
+            f"rods ('{label}.rod_length').") from None
+    c = geom._arrays()
+    effector = base - c["tool"]
+    joints = c["feet"][None] + (c["s"] * q + c["o"])[:, :, None] * c["u"][None]        # (N, 3 towers, 3)
+    rods = (joints - effector[:, None, :]) / c["L"][None, :, None]                     # unit rod directions
+    rise = np.degrees(np.arcsin(np.clip(rods[..., 2], -1.0, 1.0)))                   # (N, 3)
+    along = np.abs(np.einsum("nkj,kj->nk", rods, c["u"]))                             # (N, 3)
+    spread = np.abs(np.linalg.det(rods))                                               # (N,)
+
+    def at(i: int) -> str:
+        x, y, z = np.round(base[i], 2) + 0.0   # + 0.0: no "-0.00"
+        return f"at ({x:.2f}, {y:.2f}, {z:.2f}) mm of the workspace base"
+
+    i, k = np.unravel_index(np.argmin(rise), rise.shape)
+    if rise[i, k] < MIN_ROD_RISE:
+        span = float(np.hypot(*(joints[i, k, :2] - effector[i, :2])))
+        tilt = max(("tower_tilt_radial", "tower_tilt_tangential"), key=lambda n: abs(getattr(geom, n)[k]))
+        tilted = abs(getattr(geom, tilt)[k]) >= 45.0
+        field = f"{label}.{tilt}" if tilted else f"{label}.rod_length"
+        raise MachineSpecError(
+            f"{source}: field '{field}': the rod of tower {towers[k]} ({geom.rod_length[k]} mm) is not longer than "
+            f"the distance it spans: {at(i)} it spans {span:.2f} mm sideways and rises {rise[i, k]:.1f} degrees "
+            f"(at least {MIN_ROD_RISE} needed), so it lies flat and cannot hold the effector. "
+            + ("Stand the tower upright (a tilt of a degree or less)." if tilted else
+               f"Use longer rods, a smaller '{label}.tower_radius' or a smaller 'workspace.radius'."))
+    i, k = np.unravel_index(np.argmin(along), along.shape)
+    if along[i, k] < np.sin(np.radians(MIN_ROD_RISE)):
+        raise MachineSpecError(
+            f"{source}: field '{label}.rod_length': {at(i)} the rod of tower {towers[k]} stands at right angles "
+            "to its tower: the carriage is at the end of its reach, where moving it does not move the effector. "
+            f"Use longer rods or a smaller 'workspace.radius'.")
+    i = int(np.argmin(spread))
+    if spread[i] < MIN_ROD_SPREAD:
+        if rise[i].min() > 80.0:
+            why = (f"field '{label}.tower_radius' {geom.tower_radius} mm: the rods hang almost straight down "
+                   f"(rising {rise[i].min():.1f} degrees or more) and cannot move the effector sideways. Use a "
+                   "larger tower radius or shorter rods.")
+        else:
+            why = _towers_out_of_place(geom, label, "their rods run side by side", "the three rods lie nearly in "
+                                       "one plane")
+        raise MachineSpecError(
+            f"{source}: {why} {at(i).capitalize()} the carriages no longer fix the effector (rod spread "
+            f"{spread[i]:.3g}, at least {MIN_ROD_SPREAD} needed).")
+    # The forward kinematics takes the effector below the carriages; towers tilted or set
+    # round the wrong way put it on the other side, where the carriages give another point.
+    try:
+        miss = np.linalg.norm(geom.position_from_carriages(q) - base, axis=1)
+    except UnreachableError:
+        miss = np.full(len(base), np.inf)
+    i = int(np.argmax(miss))
+    if not miss[i] <= 1e-6 * max(1.0, geom.tower_radius):
+        why = _towers_out_of_place(geom, label, "", "")
+        raise MachineSpecError(
+            f"{source}: {why} {at(i).capitalize()} the effector does not hang below the carriages, so the "
+            f"carriages that reach it give another point ({miss[i]:.3g} mm away).")
+
+
+def _towers_out_of_place(geom: DeltaGeometry, label: str, side_by_side: str, flat: str) -> str:
+    """Which tower field to blame for a delta whose carriages do not fix its effector, and what to do."""
+    towers = "ABC"
+    th = np.asarray(geom.tower_angles)
+    gaps = {(a, b): abs((th[a] - th[b] + 180.0) % 360.0 - 180.0) for a, b in ((0, 1), (0, 2), (1, 2))}
+    (a, b), gap = min(gaps.items(), key=lambda kv: kv[1])
+    tilts = {(n, k): getattr(geom, n)[k] for n in ("tower_tilt_radial", "tower_tilt_tangential") for k in range(3)}
+    (name, k), tilt = max(tilts.items(), key=lambda kv: abs(kv[1]))
+    if gap < 20.0:
+        return (f"field '{label}.tower_angles' {list(geom.tower_angles)}: towers {towers[a]} and {towers[b]} "
+                f"stand {gap:g} degrees apart{', so ' + side_by_side if side_by_side else ''}. The towers of a "
+                "delta stand about 120 degrees apart.")
+    if abs(tilt) >= 20.0:
+        return (f"field '{label}.{name}' {list(getattr(geom, name))}: tower {towers[k]} is tilted {tilt:g} "
+                "degrees from vertical. Stand it upright (a real tower is within a degree of vertical).")
+    return (f"fields '{label}.tower_angles' {list(geom.tower_angles)}, '{label}.tower_tilt_radial' and "
+            f"'{label}.tower_tilt_tangential'{': ' + flat if flat else ''}. Stand the towers upright and about "
+            "120 degrees apart.")
 
 
 def load_machine_spec(path_or_name) -> MachineSpec:

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from pkmcal.drivers.base import IndicatorError, Rig
 from pkmcal.drivers.sim import SimIndicator, SimMachine, open_sim_rig
@@ -167,6 +168,27 @@ MALFORMED = {
     "radius too large": ("[workspace]\nradius = 300.0\n", ["workspace.radius", "300", "does not fit"]),
     "radius too large for true rods": ("[workspace]\nradius = 150.0\n[true]\nrod_length = 300.0\n",
                                        ["workspace.radius", "true geometry", "does not fit"]),
+    # impossible machines (issue 12, item 13): refused on load, naming the field
+    "all towers at 90 degrees": ("[true]\ntower_angles = [90.0, 90.0, 90.0]\n",
+                                 ["field 'true.tower_angles'", "towers A and B stand 0 degrees apart"]),
+    "nominal towers at 90 degrees": ("[nominal]\ntower_angles = 90.0\n", ["field 'nominal.tower_angles'"]),
+    "two towers together": ("[nominal]\ntower_angles = [90.0, 90.5, 330.0]\n",
+                            ["field 'nominal.tower_angles'", "towers A and B stand 0.5 degrees apart"]),
+    "90 degree radial tilt": ("[true]\ntower_tilt_radial = [90.0, 0.0, 0.0]\n",
+                              ["field 'true.tower_tilt_radial'", "tower A is tilted 90.0 degrees", "lies flat"]),
+    "90 degree tangential tilt": ("[nominal]\ntower_tilt_tangential = [0.0, -90.0, 0.0]\n",
+                                  ["field 'nominal.tower_tilt_tangential'", "tower B"]),
+    "tilt beyond 90": ("[true]\ntower_tilt_radial = [0.0, 0.0, 135.0]\n", ["true.tower_tilt_radial", "tower C"]),
+    "tilt nearly flat": ("[true]\ntower_tilt_radial = [89.0, 0.0, 0.0]\n",
+                         ["field 'true.tower_tilt_radial'", "tower A", "not longer than the distance it spans"]),
+    "rods that lie flat": ("[nominal]\nrod_length = 303.0\n",
+                           ["field 'nominal.rod_length'", "not longer than the distance it spans", "rises"]),
+    "rods hanging straight down": ("[nominal]\ntower_radius = 5.0\n[workspace]\nradius = 2.0\n",
+                                   ["field 'nominal.tower_radius'", "straight down"]),
+    "true machine cannot follow": ("[true]\ntower_tilt_tangential = [0.0, 70.0, 0.0]\n",
+                                   ["the true geometry cannot follow", "true.tower_tilt_tangential"]),
+    "negative seed": ("seed = -1\n", ["field 'seed' must be a whole number >= 0", "got -1"]),
+    "very negative seed": ("seed = -123456789012\n", ["field 'seed'", ">= 0"]),
 }
 
 
@@ -385,3 +407,37 @@ def test_z_scan_time_per_cycle_matches_the_paper(tmp_path):
                settings=ZScanSettings(datum_touches=1), progress=False)
     minutes = Session.load(tmp_path / "z").metadata["info"]["measurement_time_s"] / 60.0
     assert minutes == pytest.approx(61.0, rel=0.20)
+
+
+# -- impossible machines: refused on load, or they move over their whole base (issue 12, item 13) --------
+
+_ANGLE = st.floats(-400.0, 400.0, allow_nan=False)
+_TILT = st.floats(-100.0, 100.0, allow_nan=False)
+
+
+@settings(max_examples=150, deadline=None)
+@given(angles=st.lists(_ANGLE, min_size=3, max_size=3), tilt_r=st.lists(_TILT, min_size=3, max_size=3),
+       tilt_t=st.sampled_from([[0.0, 0.0, 0.0], [0.5, -0.5, 0.2], [0.0, 70.0, 0.0]]),
+       tower_radius=st.floats(5.0, 400.0), rod=st.floats(50.0, 600.0), radius=st.floats(10.0, 200.0),
+       which=st.sampled_from(["nominal", "true", "both"]))
+def test_a_machine_is_refused_naming_a_field_or_moves_over_its_whole_base(angles, tilt_r, tilt_t, tower_radius,
+                                                                          rod, radius, which):
+    geometry = {"tower_angles": angles, "tower_tilt_radial": tilt_r, "tower_tilt_tangential": tilt_t,
+                "tower_radius": tower_radius, "rod_length": rod}
+    data = {"workspace": {"radius": radius}}
+    for label in (["nominal", "true"] if which == "both" else [which]):
+        data[label] = dict(geometry)
+    try:
+        spec = machine_spec_from_dict(data, source="m.toml")
+    except MachineSpecError as exc:
+        msg = str(exc)
+        assert msg.startswith("m.toml: ") and ("field '" in msg or "fields '" in msg or "[true]" in msg), msg
+        return
+    world = SimWorld(spec)
+    a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    base = np.vstack([[0.0, 0.0, 0.0], np.column_stack([radius * np.cos(a), radius * np.sin(a), np.zeros(24)])])
+    for p in base:
+        world.move(p)
+        assert np.isfinite(world.true_tcp()).all()
+    back = spec.nominal.position_from_carriages(spec.nominal.carriages_from_position(base))
+    np.testing.assert_allclose(back, base, atol=1e-6)
