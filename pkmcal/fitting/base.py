@@ -256,10 +256,12 @@ def evaluate_finite(points: np.ndarray, evaluate: Callable[[np.ndarray], np.ndar
     (M,) ndarray
         The values, NaN in the rows with a non-finite coordinate.
     """
-    ok = np.isfinite(points).all(axis=1)
-    if len(ok) and ok.all():
-        # No copy of the points when all are finite (the common case; large evaluations are memory-bound).
+    # The common case, every row finite, is told by one sum: it is non-finite as soon as one
+    # coordinate is (or, harmlessly, when huge values overflow), and costs no temporary array;
+    # a large evaluation is memory-bound, so a full isfinite mask would cost half as much again.
+    if len(points) and np.isfinite(np.add.reduce(points, axis=None)):
         return evaluate(points)
+    ok = np.isfinite(points).all(axis=1)
     out = np.full(len(points), np.nan)
     if ok.any():
         out[ok] = evaluate(points[ok])
