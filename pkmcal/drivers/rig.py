@@ -46,10 +46,19 @@ A simulated rig names its machine instead::
 :func:`load_rig_file` validates a file without opening anything (every error
 names the file, the section and the field); :meth:`RigConfig.open` (or
 :func:`pkmcal.drivers.open_rig`) opens the devices.
+
+A path in a rig file (``machine_spec``) is read relative to the rig file's folder,
+must name a ``.toml`` file, and is loaded and checked with the rig file, so an
+error in it names the rig file, its field and the file it points to.
+
+:func:`rig_fingerprint` gives what a rig contributes to the fingerprint of a
+session (the machine, the rig file's settings, the tool): a resume with another
+rig is refused.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import re
@@ -59,6 +68,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
+import numpy as np
+
 from pkmcal.common.checks import finite, non_negative, positive, whole
 from pkmcal.common.tomlfile import read_toml
 from pkmcal.drivers.base import Camera, DeviceError, Rig
@@ -67,11 +78,12 @@ from pkmcal.drivers.controller import GcodeController, parse_outputs
 from pkmcal.drivers.digimatic import DigimaticIndicator
 from pkmcal.drivers.moonraker import MoonrakerController
 from pkmcal.drivers.safety import Envelope
-from pkmcal.drivers.sim import open_sim_rig
-from pkmcal.sim.spec import preset_names
+from pkmcal.drivers.sim import SimCamera, SimMachine, open_sim_rig
+from pkmcal.session import pkmcal_version
+from pkmcal.sim.spec import MachineSpec, MachineSpecError, load_machine_spec, preset_names
 
 __all__ = ["RigConfig", "RigFileError", "HardwareRig", "load_rig_file", "is_rig_file", "RIG_SCHEMA",
-           "MACHINE_DRIVERS"]
+           "MACHINE_DRIVERS", "CONNECTION_FIELDS", "rig_fingerprint"]
 
 
 class RigFileError(ValueError):
@@ -319,9 +331,10 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
         if extra:
             raise RigFileError(f"{src}: section [{extra[0]}] is for real rigs (backend = \"real\"); a simulated "
                                "rig takes only [rig] with machine_spec and seed")
-        spec = rig.get("machine_spec", "paper_like")
-        if spec not in preset_names() and not Path(spec).is_absolute():
-            spec = str(p.parent / spec)
+        spec = _machine_spec_path(rig.get("machine_spec", "paper_like"), p, src)
+        if "seed" in rig:
+            whole(rig["seed"], "field 'seed'", f"{src}: section [rig]", minimum=0,
+                  hint="the seed of the simulated noise", error=RigFileError)
         return RigConfig(path=p, name=rig["name"], backend="sim", description=rig.get("description", ""),
                          machine_spec=spec, seed=rig.get("seed"))
     for key in ("machine_spec", "seed"):
@@ -411,6 +424,106 @@ def rig_config_from_dict(data: dict, path) -> RigConfig:
                      machine=m, envelope=env, safety=data.get("safety", {}), indicator=ind, camera=cam)
 
 
+def _machine_spec_path(value: str, rig_file: Path, src: str) -> str:
+    """A sim rig file's ``machine_spec``: a preset name, or a machine TOML file found from the rig file's folder.
+
+    The file is loaded and checked here, so that its errors name the rig file and the field
+    that led to it; a path that does not name a ``.toml`` file is refused before anything is
+    opened.
+    """
+    if value in preset_names():
+        return value
+    where = f"{src}: section [rig]: field 'machine_spec' = {value!r}"
+    if not value.lower().endswith(".toml"):
+        raise RigFileError(f"{where}: neither a preset ({', '.join(preset_names())}) nor a machine TOML file "
+                           "(a path ending in .toml, relative to the rig file's folder)")
+    path = Path(value)
+    if not path.is_absolute():
+        path = rig_file.parent / path
+    if not path.is_file():
+        raise RigFileError(f"{where}: the machine file {path} is not there (a relative path is read from the "
+                           "rig file's folder); give the path of a machine TOML file, or a preset name")
+    try:
+        load_machine_spec(path)
+    except MachineSpecError as exc:
+        raise RigFileError(f"{where}: {exc}") from None
+    return str(path)
+
+
+# ---------------------------------------------------------------- fingerprint
+
+CONNECTION_FIELDS = frozenset({"port", "url", "baudrate", "api_key", "timeout", "move_timeout", "boot_wait",
+                               "line_numbers", "max_resends", "index", "path", "camera_num"})
+"""Rig-file fields that say how a device is reached, not what it measures: a session resumed with
+the device on another port, or with another timeout, is the same measurement."""
+
+
+def _settings(section: dict) -> dict:
+    return {k: v for k, v in _public(section).items() if k not in CONNECTION_FIELDS}
+
+
+def rig_fingerprint(rig: Rig, devices=("indicator", "camera")) -> dict:
+    """What a rig contributes to the fingerprint of a session measured with it.
+
+    A session stores it (:meth:`pkmcal.session.Session.open`, ``fingerprint=``) and a resume
+    with a rig that gives another one is refused, naming the first field that differs.
+
+    Parameters
+    ----------
+    rig : Rig
+        A simulated rig (:func:`pkmcal.drivers.sim.open_sim_rig`), a rig opened from a rig
+        file (:meth:`RigConfig.open`), or any other Rig.
+    devices : sequence of {"indicator", "camera"}
+        The tools the measurement uses: their settings are taken in, the others' left out
+        (a z scan does not change when the camera does).
+
+    Returns
+    -------
+    dict
+        ``machine_spec``: the simulated machine in the TOML layout of
+        :meth:`~pkmcal.sim.spec.MachineSpec.to_dict`, less its free ``description``
+        and its ``seed``; ``seed``: the simulated noise seed; ``rig``: a real rig
+        file's settings ([machine], [envelope], [safety] and the sections of the
+        tools used), less secrets and :data:`CONNECTION_FIELDS`; ``tool``: per tool
+        used, what the rig says of it (the indicator's travel and resolution [mm],
+        the camera's image size [px] and, for the simulated camera, its lens, board
+        and lights); ``versions``: pkmcal's (and numpy's for a simulated rig, whose
+        noise numpy draws). Keys that do not apply are left out.
+    """
+    out: dict[str, Any] = {}
+    # The simulated machine device carries its world: a Rig rebuilt around it (other devices,
+    # the same machine) is the same setup.
+    world = rig.machine.world if isinstance(rig.machine, SimMachine) else getattr(rig, "world", None)
+    spec = getattr(world, "spec", None)
+    if isinstance(spec, MachineSpec):
+        machine = spec.to_dict()
+        machine.pop("description", None)
+        out["seed"] = machine.pop("seed")
+        out["machine_spec"] = machine
+    cfg = getattr(rig, "config", None)
+    if isinstance(cfg, RigConfig) and cfg.backend == "real":
+        settings = {sec: _settings(getattr(cfg, sec)) for sec in ("machine", "envelope")}
+        settings["max_correction"] = cfg.max_correction
+        for sec in devices:
+            if getattr(cfg, sec, None) is not None:
+                settings[sec] = _settings(getattr(cfg, sec))
+        out["rig"] = settings
+    tool: dict[str, Any] = {}
+    if "indicator" in devices and rig.indicator is not None:
+        tool["indicator"] = {"travel": float(rig.indicator.travel), "resolution": float(rig.indicator.resolution)}
+    if "camera" in devices and rig.camera is not None:
+        camera = {"width": int(rig.camera.width), "height": int(rig.camera.height)}
+        if isinstance(rig.camera, SimCamera):
+            camera.update({part: dataclasses.asdict(getattr(rig.camera, attr))
+                           for part, attr in (("lens", "spec"), ("board", "board"), ("lights", "lights"))})
+        tool["camera"] = camera
+    out["tool"] = tool
+    out["versions"] = {"pkmcal": pkmcal_version()}
+    if isinstance(spec, MachineSpec):
+        out["versions"]["numpy"] = np.__version__
+    return out
+
+
 # ---------------------------------------------------------------- opening
 
 class HardwareRig(Rig):
@@ -449,6 +562,7 @@ def _open_sim(cfg: RigConfig, seed) -> Rig:
     rig = open_sim_rig(cfg.machine_spec, seed=seed)
     rig.name = cfg.name
     rig.info = {**rig.info, "rig_file": cfg.path.name, "rig": cfg.name}
+    rig.config = cfg
     return rig
 
 

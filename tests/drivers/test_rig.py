@@ -9,6 +9,7 @@ import pytest
 
 from pkmcal.drivers import (Camera, DeviceError, HardwareRig, Indicator, Machine, Rig, RigConfig, RigFileError,
                             is_rig_file, load_rig_file, open_rig)
+from pkmcal.drivers.rig import rig_fingerprint
 from pkmcal.sim import MachineSpecError, load_machine_spec
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "rigs"
@@ -343,3 +344,113 @@ def test_a_moonraker_rig_over_the_fake_moonraker(tmp_path):
         assert fw.outputs["leds"] == 0.5
         rig.close()
     fw.stop()
+
+
+# ------------------------------------------------------------------ paths in a rig file (issue 12, item 14)
+
+SIM_RIG = '[rig]\nname = "t"\nbackend = "sim"\nmachine_spec = {spec!r}\n'
+
+
+@pytest.mark.parametrize("spec, words", [
+    ("../../../../etc/passwd", "neither a preset"),
+    ("/etc/passwd", "neither a preset"),
+    ("machines", "neither a preset"),
+    ("paper_like.json", "neither a preset"),
+    ("", "neither a preset"),
+    ("nowhere.toml", "the machine file .*nowhere.toml is not there"),
+    ("../nowhere/m.toml", "the machine file .*m.toml is not there"),
+])
+def test_a_sim_rig_file_refuses_a_machine_spec_that_is_not_a_machine_file(tmp_path, monkeypatch, spec, words):
+    opened = []
+    monkeypatch.setattr("pkmcal.drivers.rig.load_machine_spec", lambda p: opened.append(p))
+    rig_file = write(tmp_path, SIM_RIG.format(spec=spec))
+    with pytest.raises(RigFileError, match=words) as info:
+        load_rig_file(rig_file)
+    msg = str(info.value)
+    assert msg.startswith(f"{rig_file}: section [rig]: field 'machine_spec' = {spec!r}")
+    assert opened == []                                  # nothing was read
+
+
+def test_a_machine_spec_path_is_read_from_the_rig_files_folder_whatever_the_working_folder(tmp_path, monkeypatch):
+    (tmp_path / "machines").mkdir()
+    (tmp_path / "rigs").mkdir()
+    write(tmp_path / "machines", 'name = "beside"\nseed = 1\n', "m.toml")
+    rig_file = write(tmp_path / "rigs", SIM_RIG.format(spec="../machines/m.toml"))
+    monkeypatch.chdir(tmp_path / "machines")             # a "m.toml" here must not be the one found
+    write(tmp_path / "machines", 'name = "wrong"\n', "m2.toml")
+    cfg = load_rig_file(rig_file)
+    assert Path(cfg.machine_spec).resolve() == (tmp_path / "machines" / "m.toml").resolve()
+    assert open_rig(rig_file).world.spec.name == "beside"
+    absolute = write(tmp_path / "rigs", SIM_RIG.format(spec=str(tmp_path / "machines" / "m.toml")), "abs.toml")
+    assert open_rig(absolute).world.spec.name == "beside"
+
+
+@pytest.mark.parametrize("machine, words", [
+    ('[nominal]\nrod_lenght = 350.0\n', "unknown field 'nominal.rod_lenght'"),
+    ('seed = -1\n', "field 'seed' must be a whole number >= 0"),
+    ('[true]\ntower_angles = [90.0, 90.0, 90.0]\n', "field 'true.tower_angles'"),
+    ('name = "x\n', "not valid TOML"),
+])
+def test_an_error_in_the_machine_file_names_the_rig_file_its_field_and_the_machine_file(tmp_path, machine, words):
+    spec = write(tmp_path, machine, "bad_machine.toml")
+    rig_file = write(tmp_path, SIM_RIG.format(spec="bad_machine.toml"))
+    with pytest.raises(RigFileError, match=words) as info:
+        load_rig_file(rig_file)
+    msg = str(info.value)
+    assert msg.startswith(f"{rig_file}: section [rig]: field 'machine_spec' = 'bad_machine.toml': {spec}")
+
+
+@pytest.mark.parametrize("seed", ["-1", "-99999999999"])
+def test_a_negative_seed_in_a_rig_file_names_the_field(tmp_path, seed):
+    rig_file = write(tmp_path, SIM_RIG.format(spec="paper_like") + f"seed = {seed}\n")
+    with pytest.raises(RigFileError, match=rf"section \[rig\]: field 'seed' must be a whole number >= 0 "
+                                           rf"\(the seed of the simulated noise\), got {seed}"):
+        load_rig_file(rig_file)
+
+
+# ------------------------------------------------------------------ fingerprint (issue 12, item 2)
+
+def test_the_fingerprint_of_a_simulated_rig_holds_the_machine_seed_tool_and_versions(tmp_path):
+    rig = open_rig("paper_like")
+    fp = rig_fingerprint(rig, ("indicator",))
+    assert fp["machine_spec"]["true"]["tower_radius"] == 176.23 and "description" not in fp["machine_spec"]
+    assert fp["seed"] == 2053 and "rig" not in fp
+    assert fp["tool"] == {"indicator": {"travel": 12.7, "resolution": 0.001}}
+    assert fp["versions"]["pkmcal"] and fp["versions"]["numpy"] == np.__version__
+    assert rig_fingerprint(open_rig("paper_like", seed=5), ("indicator",))["seed"] == 5
+    cam = rig_fingerprint(rig, ("camera",))["tool"]["camera"]
+    assert cam["width"] == rig.camera.width and cam["lens"]["fx"] > 0 and "square" in cam["board"]
+    # the same machine through a sim rig file: the same fingerprint
+    write(tmp_path, SIM_RIG.format(spec="paper_like") + "seed = 2053\n")
+    assert rig_fingerprint(open_rig(tmp_path / "rig.toml"), ("indicator",)) == fp
+    # a rig rebuilt around the same simulated machine is the same setup
+    again = Rig(machine=rig.machine, indicator=rig.indicator, clock=rig.clock, name=rig.name)
+    assert rig_fingerprint(again, ("indicator",)) == fp
+
+
+class _Ind:
+    travel, resolution = 12.7, 0.001
+
+
+def test_the_fingerprint_of_a_real_rig_holds_its_settings_not_its_ports(tmp_path):
+
+    def fingerprint(text):
+        rig = HardwareRig(machine=None, indicator=_Ind(), name="bench")
+        rig.config = load_rig_file(write(tmp_path, text))
+        return rig_fingerprint(rig, ("indicator",))
+
+    fp = fingerprint(REAL)
+    assert fp["rig"]["envelope"] == {"radius": 135.0, "z_min": -1.0, "z_max": 250.0}
+    assert fp["rig"]["max_correction"] == 2.5 and "camera" not in fp["rig"]
+    assert "port" not in fp["rig"]["machine"] and "port" not in fp["rig"]["indicator"]
+    assert "machine_spec" not in fp and "numpy" not in fp["versions"]
+    same = [('port = "/dev/ttyACM9"', 'port = "/dev/ttyACM0"'), ('timeout = 0.5', 'timeout = 3.0'),
+            ('index = 0', 'index = 2'), ('width = 64', 'width = 128')]
+    for change in same:
+        assert fingerprint(edit(REAL, *change)) == fp, change
+    for change, key in [(('radius = 135.0', 'radius = 130.0'), "envelope"),
+                        (('max_correction = 2.5', 'max_correction = 3.0'), "max_correction"),
+                        (('timeout = 0.5', 'timeout = 0.5\nsign = -1'), "indicator"),
+                        (('laser = 4', 'laser = 6'), "machine")]:
+        other = fingerprint(edit(REAL, *change))
+        assert other["rig"][key] != fp["rig"][key], change
