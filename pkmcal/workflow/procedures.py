@@ -11,6 +11,25 @@ from above at every point loads the carriages the same way each time, so
 backlash adds a constant that the datum removes. Before the grid, the machine
 touches the datum point (the grid centre) a few times: its mean reading is the
 zero of the map.
+
+Every scan's session records what defines its measurement: the plan (grid,
+cycles, settings, compensation) as its identity, and the setup (the machine,
+the rig file, the tool, the versions: :func:`pkmcal.drivers.rig.rig_fingerprint`)
+as its fingerprint. A resume with another plan or setup is refused, naming the
+field that differs, so a session never holds readings of two machines.
+
+Machine time
+------------
+``info.measurement_time_s`` of a scan's session is the machine (clock) time of
+its stops, summed over the runs that made it. A run notes where its time
+starts (``info.run_started``) before its first stop. A run that completes the
+session counts to its end; one that stops part-way (an error, Ctrl-C) counts
+to its last record, and so does one that is killed, whose time the next resume
+takes from the records: the stop under way is taken again, so its time is
+counted once. The homing that a resume needs before it goes on is not
+measurement, and is kept apart as ``info.recovery_time_s``. So a session
+interrupted and resumed reports the time of an uninterrupted one, to within
+the approach from the home position to the stop where it goes on.
 """
 
 from __future__ import annotations
@@ -28,14 +47,18 @@ from tqdm.auto import tqdm
 
 from pkmcal.common.atomic import atomic_write
 from pkmcal.drivers.base import CompensatedMachine, DeviceError, IndicatorError, Rig
+from pkmcal.drivers.rig import rig_fingerprint
 from pkmcal.drivers.safety import SafeCompensatedMachine
 from pkmcal.session import Session
 from pkmcal.workspace import CircularGrid, cycle_plan
 
 __all__ = ["Z_COLUMNS", "ZScanSettings", "IndicatorRangeError", "z_plan", "run_z_scan", "datum_index",
-           "session_grid", "XY_COLUMNS", "XYScanSettings", "xy_plan", "run_xy_scan", "take_image_pair"]
+           "session_grid", "XY_COLUMNS", "XYScanSettings", "xy_plan", "run_xy_scan", "take_image_pair",
+           "SCAN_KEY"]
 
 Z_COLUMNS = ["phase", "cycle", "direction", "seq", "point", "x", "y", "z", "reading", "t_sim", "t_wall"]
+SCAN_KEY = ["phase", "cycle", "seq"]
+"""The columns that tell a scan's records apart: one record per stop of the plan."""
 
 
 class IndicatorRangeError(RuntimeError):
@@ -126,14 +149,16 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
     ------
     IndicatorRangeError
         A reading at the end of the travel; names the grid point. The readings
-        before it are on disk: fix the setup and call again with ``resume=True``.
+        before it are on disk, but relative to the indicator's setting and the
+        measurement height: fix the setup and scan into a new session (a resume
+        with another machine spec or grid is refused).
     """
     s = settings or ZScanSettings()
     if rig.indicator is None:
         raise ValueError("the rig has no indicator; the z scan needs one")
     rig.check_grid(grid)
     plan = z_plan(grid, cycles, directions, s.datum_touches)
-    session, todo = _open_scan(rig, session_path, grid, plan, Z_COLUMNS, kind, resume, info,
+    session, todo = _open_scan(rig, session_path, grid, plan, Z_COLUMNS, kind, resume, info, ("indicator",),
                                procedure="z-scan", cycles=int(cycles), directions=directions,
                                settings=s.to_dict(), compensation=_comp_name(compensation))
     machine = _compensated(rig, compensation) if compensation is not None else rig.machine
@@ -141,7 +166,8 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
     up = np.array([0.0, 0.0, s.retreat])
     t_start = rig.clock.now()
     try:
-        for phase, cycle, direction, seq, point in _stops(machine, todo, progress, kind):
+        t_start = _start_run(rig, machine, session, todo)
+        for phase, cycle, direction, seq, point in _stops(todo, progress, kind):
             p = points[point]
             # The datum is always touched without compensation: it is the zero of
             # the machine frame, the same one the calibration scan was referenced to.
@@ -161,39 +187,90 @@ def run_z_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, d
     return session
 
 
-def _stops(machine, todo, progress: bool, kind: str):
-    """The remaining stops ``(phase, cycle, direction, seq, point)`` of a scan, behind a progress bar.
+def _start_run(rig: Rig, machine, session: Session, todo: list) -> float:
+    """Home the machine if any stop is left; return the clock time where this run's measurement starts.
 
-    The machine is homed once, before the first stop, and only if any stop is left: a resumed
-    session that is already complete does not move the machine.
+    A session that is already complete does not move the machine. The start is noted in the
+    session before the first stop, so that the time of a run that is killed is not lost (see
+    "Machine time" in the module docstring); the homing of a resume is recovery, not measurement.
     """
-    if todo:
-        machine.home()
+    t = rig.clock.now()
+    if not todo:
+        return t
+    resumed = session.count > 0
+    machine.home()
+    recovery = {}
+    if resumed:
+        t_homed = rig.clock.now()
+        recovery = {"recovery_time_s": _info_number(session, "recovery_time_s") + (t_homed - t)}
+        t = t_homed
+    session.update_info(run_started={"t_sim": t, "records": session.count}, **recovery)
+    return t
+
+
+def _stops(todo, progress: bool, kind: str):
+    """The remaining stops ``(phase, cycle, direction, seq, point)`` of a scan, behind a progress bar."""
     yield from tqdm(todo, disable=not progress, desc=f"{kind} scan", unit="pt")
 
 
 def _open_scan(rig: Rig, session_path, grid: CircularGrid, plan: list, columns: list, kind: str, resume: bool,
-               info: dict | None, **identity) -> tuple[Session, list]:
+               info: dict | None, devices: tuple, **identity) -> tuple[Session, list]:
     """Open (or resume) a scan's session; return it with the stops still to do.
 
     ``identity`` (procedure, cycles, settings, compensation, ...) must match on
-    resume, with the grid and the machine: a session belongs to one plan."""
+    resume, with the grid and the machine: a session belongs to one plan. So must the
+    fingerprint of the rig with the tools in ``devices``: a session belongs to one setup.
+    The time of a run that was killed is taken into the session's measurement time."""
     ident = {"procedure": identity.pop("procedure"), "grid": grid.to_dict(), "points": grid.size,
              **identity, "machine": rig.name}
     meta = {"rig": rig.info, "readings_planned": len(plan), **(info or {})}
-    session = Session.open(session_path, kind=kind, columns=columns, identity=ident, info=meta, resume=resume)
-    done = session.done(["phase", "cycle", "seq"])
+    session = Session.open(session_path, kind=kind, columns=columns, identity=ident, info=meta, resume=resume,
+                           fingerprint=rig_fingerprint(rig, devices), key=SCAN_KEY)
+    try:
+        _recover_time(session)
+    except BaseException:
+        session.close()
+        raise
+    done = session.done(SCAN_KEY)
     return session, [p for p in plan if (p[0], p[1], p[3]) not in done]
 
 
+def _recover_time(session: Session) -> None:
+    """Take the time of a run that did not complete the session (its start noted) into the measurement time.
+
+    Its time runs from its noted start to its last record: the stop that was under way is taken
+    again by the resume, which counts its time.
+    """
+    run = session.metadata["info"].get("run_started")
+    if not isinstance(run, dict):
+        return
+    start, first = run.get("t_sim"), run.get("records")
+    part = 0.0
+    if isinstance(start, (int, float)) and isinstance(first, int) and 0 <= first:
+        times = session.records()["t_sim"].to_numpy(dtype=float)[first:]
+        if times.size and np.isfinite(times[-1]) and times[-1] > start:
+            part = float(times[-1] - start)
+    session.update_info(measurement_time_s=_info_number(session, "measurement_time_s") + part, run_started=None)
+
+
+def _info_number(session: Session, name: str) -> float:
+    value = session.metadata.get("info", {}).get(name)
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else 0.0
+
+
 def _close_scan(session: Session, seconds: float, *, finished: bool) -> None:
-    """Add this run's measurement time to the session, mark it finished if it is, close it."""
-    total = _add_time(session, seconds)
-    if finished:
-        session.finish(measurement_time_s=total)
-    else:
-        session.update_info(measurement_time_s=total)
-    session.close()
+    """Add this run's measurement time to the session, mark it finished if it is, close it.
+
+    ``seconds`` is the run's whole time; a run that stops part-way counts to its last record
+    instead (see "Machine time" in the module docstring).
+    """
+    try:
+        if finished:
+            session.finish(measurement_time_s=_add_time(session, seconds), run_started=None)
+        else:
+            _recover_time(session)
+    finally:
+        session.close()
 
 
 def _add_time(session: Session, seconds: float) -> float:
@@ -214,11 +291,13 @@ def _read(rig: Rig, s: ZScanSettings, point: int, p: np.ndarray) -> float:
     if value <= s.range_margin:
         raise IndicatorRangeError(
             f"indicator reads {value:.3f} mm at {where}: the spindle does not touch the table. Lower the "
-            "measurement height (grid z) or set the indicator with more preload, then resume the session.")
+            "measurement height (grid z) or set the indicator with more preload, then start a new session: "
+            "the readings so far are relative to the present setting, so a resume cannot continue them.")
     if value >= travel - s.range_margin:
         raise IndicatorRangeError(
             f"indicator reads {value:.3f} mm at {where}, the end of its {travel} mm travel: the machine is "
-            "pressing it in too far. Raise the measurement height or reduce the preload, then resume.")
+            "pressing it in too far. Raise the measurement height or reduce the preload, then start a new "
+            "session: the readings so far are relative to the present setting.")
     return value
 
 
@@ -294,7 +373,7 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
     rig.check_grid(grid)
     plan = xy_plan(grid, cycles, directions)
     active = compensation if compensation is not None else z_compensation
-    session, todo = _open_scan(rig, session_path, grid, plan, XY_COLUMNS, kind, resume, info,
+    session, todo = _open_scan(rig, session_path, grid, plan, XY_COLUMNS, kind, resume, info, ("camera",),
                                procedure="xy-scan", cycles=int(cycles), directions=directions,
                                settings=s.to_dict(), compensation=_comp_name(active),
                                camera={"width": int(rig.camera.width), "height": int(rig.camera.height)})
@@ -318,7 +397,8 @@ def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, 
             session.append(row)
 
     try:
-        for phase, cycle, direction, seq, point in _stops(machine, todo, progress, kind):
+        t_start = _start_run(rig, machine, session, todo)
+        for phase, cycle, direction, seq, point in _stops(todo, progress, kind):
             p = points[point]
             machine.move_to(p)
             machine.wait_until_stopped()

@@ -47,9 +47,10 @@ from matplotlib.patches import Circle, Polygon
 
 from pkmcal.common.atomic import atomic_write
 from pkmcal.common.images import gray8, read_image
-from pkmcal.session import Session
+from pkmcal.session import Session, record_line
 from pkmcal.vision.corners import Corners, DetectionFailure, detect_corners_opencv, detect_corners_paper
 from pkmcal.vision.measure import LocalMeasurement, measure_point
+from pkmcal.workflow.procedures import SCAN_KEY
 from pkmcal.workflow.xyprocess import RESULTS_FILE, load_xy_results
 
 __all__ = ["PointReview", "review_point", "rectify", "draw_review", "review_quality", "ReviewFlags",
@@ -145,10 +146,13 @@ def review_point(session_path, point: int, cycle: int = 0, *, intrinsics=None, s
     ------
     KeyError
         The session has no stop at this point and cycle (the message lists what it has).
+    pkmcal.session.OutsideSessionError
+        The stop's record names an image outside the session folder (nothing is opened).
     """
 
     root = Path(session_path)
-    rec = Session.load(root).records()
+    session = Session.load(root, key=SCAN_KEY)
+    rec = session.records()
     hit = rec[(rec["point"] == int(point)) & (rec["cycle"] == int(cycle))]
     if hit.empty:
         raise KeyError(f"{root}: no stop at grid point {point} in cycle {cycle}; the session has points "
@@ -162,7 +166,8 @@ def review_point(session_path, point: int, cycle: int = 0, *, intrinsics=None, s
         r = results[(results["point"] == int(point)) & (results["cycle"] == int(cycle))]
         if not r.empty:
             result = r.iloc[-1].to_dict()
-    laser, led = (read_image(root / str(row[key])) for key in ("laser_png", "led_png"))
+    laser, led = (read_image(session.file(row[key], line=record_line(hit.index[-1]), column=key))
+                  if isinstance(row[key], str) and row[key] else None for key in ("laser_png", "led_png"))
     laser, led = (gray8(img) if img is not None and img.ndim == 3 else img for img in (laser, led))
     review = PointReview(point=int(point), cycle=int(cycle),
                          commanded=row[["x", "y", "z"]].to_numpy(float), laser=laser, led=led, result=result,
@@ -562,7 +567,7 @@ class ReviewBrowser:
         self.flags = flags
         self.options = {"intrinsics": intrinsics, "square": float(square), "locator": locator,
                         "image_axes": image_axes}
-        rec = Session.load(self.session_path).records()
+        rec = Session.load(self.session_path, key=SCAN_KEY).records()
         self.results = (load_xy_results(self.session_path) if (self.session_path / RESULTS_FILE).is_file()
                         else None)
         self._where = (rec.drop_duplicates("point").set_index("point")[["x", "y"]].sort_index())

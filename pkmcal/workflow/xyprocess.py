@@ -9,7 +9,9 @@ default; a ``dask.distributed`` client's ``get_executor()`` works the same way).
 Every image pair gives one row of the results table; a pair that cannot be
 measured (no board, dark or saturated image, spot outside the view, wrong size,
 corrupt PNG) is flagged with the reason and left out of the fit, and the batch
-goes on.
+goes on. A record that names an image outside the session folder (an absolute
+path, ``..``, a symbolic link out of it) is not an image problem but a damaged
+session: the batch is refused before any image is opened, naming the line.
 """
 
 from __future__ import annotations
@@ -26,11 +28,12 @@ from tqdm.auto import tqdm
 from pkmcal.common.atomic import atomic_write
 from pkmcal.common.images import read_image
 from pkmcal.errormap import ErrorMap, robust_keep
-from pkmcal.session import Session
+from pkmcal.session import Session, record_line, session_file
 from pkmcal.vision.corners import DetectionFailure
 from pkmcal.vision.datum import RigidTransform, fit_rigid, unwrap_squares
 from pkmcal.vision.intrinsics import Intrinsics
 from pkmcal.vision.measure import measure_point
+from pkmcal.workflow.procedures import SCAN_KEY
 from pkmcal.workspace import CircularGrid
 
 __all__ = ["RESULT_COLUMNS", "process_xy_session", "process_pair", "xy_error_maps", "load_xy_results"]
@@ -48,6 +51,11 @@ def process_pair(root: str, row: dict, options: dict) -> dict:
     ----------
     root : session folder; row : the session record; options : measure_point
         keyword arguments plus ``intrinsics`` (dict or None) and ``expected_shape``.
+
+    Raises
+    ------
+    pkmcal.session.OutsideSessionError
+        The record names an image outside the session folder (nothing is opened).
     """
 
     out = {k: row[k] for k in ("point", "cycle", "direction", "seq", "x", "y", "z")}
@@ -56,7 +64,11 @@ def process_pair(root: str, row: dict, options: dict) -> dict:
                 "locator": options.get("locator", ""), "flag": "", "reason": ""})
     imgs = []
     for key in ("laser_png", "led_png"):
-        img = read_image(Path(root) / row[key])
+        name = row[key]
+        if not isinstance(name, str) or not name:
+            out.update(flag="corrupt_image", reason=f"{key}: the record names no image")
+            return out
+        img = read_image(session_file(root, name, column=key))
         if img is None:
             out.update(flag="corrupt_image", reason=f"{row[key]}: missing, empty or not a readable PNG")
             return out
@@ -114,9 +126,20 @@ def process_xy_session(session_path, *, intrinsics=None, square: float = 10.0, d
     -------
     DataFrame
         One row per image pair, columns ``RESULT_COLUMNS``.
+
+    Raises
+    ------
+    pkmcal.session.OutsideSessionError
+        A record names an image outside the session folder; nothing is processed.
+    pkmcal.session.DuplicateRecordError
+        Two records of the session are the same stop.
     """
-    session = Session.load(session_path)
+    session = Session.load(session_path, key=SCAN_KEY)
     records = session.records()
+    for i, names in enumerate(zip(records["laser_png"], records["led_png"])):
+        for column, name in zip(("laser_png", "led_png"), names):
+            if isinstance(name, str) and name:
+                session.file(name, line=record_line(i), column=column)
     shape = (int(session.metadata["identity"]["camera"]["height"]),
              int(session.metadata["identity"]["camera"]["width"]))
     options = {"square": float(square), "detector": detector, "locator": locator, "image_axes": image_axes,

@@ -193,12 +193,19 @@ def test_indicator_out_of_contact_names_the_point_and_resume_works(tmp_path):
     x, y, z = GRID.points[point]
     assert f"grid point {point} ({x:.3f}, {y:.3f}, {z:.3f})" in msg
     assert Session.load(tmp_path / "z").metadata["finished"] is None
-    # fix the indicator (the right preload), same machine: resume completes the session
+    assert "new session" in msg
+    # the indicator set with the right preload reads from another zero: the session's readings
+    # cannot be continued with it (issue 12, item 2), a new session completes
     fixed = open_rig(spec)
-    run_z_scan(fixed, tmp_path / "z", GRID, cycles=CYCLES, settings=SETTINGS, resume=True, progress=False)
-    keys = keys_of(tmp_path / "z")
-    assert keys[:len(done)] == done
-    assert sorted(keys) == sorted(planned_keys()) and len(keys) == len(set(keys))
+    before = (tmp_path / "z" / "records.csv").read_bytes()
+    with pytest.raises(SessionMismatchError, match=r"fingerprint\.machine_spec\.indicator\.preload: on disk 3\.0, "
+                                                   r"requested 6\.0") as err:
+        run_z_scan(fixed, tmp_path / "z", GRID, cycles=CYCLES, settings=SETTINGS, resume=True, progress=False)
+    assert "choose a new session folder" in str(err.value)
+    assert (tmp_path / "z" / "records.csv").read_bytes() == before
+    run_z_scan(fixed, tmp_path / "z2", GRID, cycles=CYCLES, settings=SETTINGS, progress=False)
+    keys = keys_of(tmp_path / "z2")
+    assert keys == planned_keys()
 
 
 @pytest.mark.parametrize("value, words", [(0.0, "does not touch the table"), (12.7, "end of its 12.7 mm travel"),
