@@ -14,7 +14,7 @@ def _compare(args) -> int:
     maps = args.map
     res = run_compare(args.out, maps=maps, machine=args.machine, schemes=args.schemes, spacing=args.spacing,
                       evaluation=args.evaluation, quick=args.quick, measurement=args.measurement, cycles=args.cycles,
-                      seed=args.seed, progress=not args.no_progress)
+                      seed=args.seed, progress=not args.no_progress, force=args.force)
     print(f"results written to {res.out}/ (read summary.md first)")
     metric = "mean_abs"
     for _, r in res.best.iterrows():
@@ -68,6 +68,8 @@ def add_parser(sub) -> None:
     c.add_argument("--seed", type=int, help="noise seed (default: the machine's) / k-fold seed (default 0)")
     c.add_argument("--quick", action="store_true", help="coarse settings that run in seconds")
     c.add_argument("--out", required=True, help="results folder")
+    c.add_argument("--force", action="store_true",
+                   help="write into --out even if another command (demo, ...) made it, or it is not empty")
     c.add_argument("--no-progress", action="store_true", help="no progress bars")
     c.set_defaults(func=_compare)
 

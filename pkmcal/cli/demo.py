@@ -11,7 +11,8 @@ def _demo(args) -> int:
     protocol = "paper" if args.paper else "quick" if args.quick else "default"
     result = run_demo(args.out, machine=args.machine, protocol=protocol, spacing=args.spacing,
                       cycles=args.cycles, seed=args.seed, xy=not args.no_xy, keep_images=args.keep_images,
-                      resume=args.resume, progress=not args.no_progress, engrave=not args.no_engraving)
+                      resume=args.resume, progress=not args.no_progress, engrave=not args.no_engraving,
+                      force=args.force)
     print(f"results written to {result.out}/ (read summary.md first)")
     t = result.table2
     for _, r in t.iterrows():
@@ -37,5 +38,7 @@ def add_parser(sub) -> None:
     d.add_argument("--keep-images", action="store_true",
                    help="keep the verification runs' images (about 0.5 MB a point; the calibration scan's are kept)")
     d.add_argument("--resume", action="store_true", help="continue the sessions of an interrupted run in --out")
+    d.add_argument("--force", action="store_true",
+                   help="write into --out even if another command (compare, ...) made it, or it is not empty")
     d.add_argument("--no-progress", action="store_true", help="no progress bars")
     d.set_defaults(func=_demo)

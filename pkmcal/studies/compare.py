@@ -21,7 +21,9 @@ Two kinds of input:
 - ``evaluation.csv`` (machine only): cross-validation of the measured maps at the main spacing;
 - ``summary.md``: read this first: the table, the best scheme per direction and why to trust it;
 - ``learning_curve.pdf/.png`` (machine only), ``scheme_bars.pdf/.png`` and
-  ``residuals_<source>_<direction>.pdf/.png``: one panel per scheme.
+  ``residuals_<source>_<direction>.pdf/.png``: one panel per scheme;
+- ``.pkmcal-output.json``: the mark of a compare results folder (:mod:`pkmcal.common.outputs`):
+  a folder that another command made (a demo's) is refused unless ``force=True``.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ import numpy as np
 import pandas as pd
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.checks import whole
+from pkmcal.common.outputs import claim_output_folder
 from pkmcal.errormap import ErrorMap
 from pkmcal.export.firmware import load_firmware_map
 from pkmcal.export.plots import save_figure
@@ -357,13 +361,15 @@ def _machine_summary(res: dict, best: pd.DataFrame, files, wall: float) -> str:
 def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | None = None,
                 evaluation: str = "kfold", quick: bool = False, measurement: str = "direct",
                 cycles: int | None = None, k: int = 5, seed: int | None = None,
-                progress: bool = False) -> CompareResult:
+                progress: bool = False, force: bool = False) -> CompareResult:
     """Compare schemes on measured maps or on a simulated machine and write the results folder.
 
     Parameters
     ----------
     out : path
-        Results folder (created; files in it are replaced).
+        Results folder (created and marked as a compare's; the files of an earlier
+        compare in it are replaced). A folder that another command made, or one
+        that is not empty and unmarked, is refused unless ``force=True``.
     maps : str, path, ErrorMap or list of them
         See :func:`load_maps`. Exactly one of ``maps`` and ``machine``.
     machine : preset name, machine TOML file or MachineSpec
@@ -375,19 +381,27 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
     quick : bool
         Coarse settings that run in seconds (:data:`QUICK`).
     measurement, cycles : machine only (see :func:`compare_machine`).
-    k, seed : k-fold settings (and the machine's noise seed).
+    k, seed : k-fold settings (and the machine's noise seed); ``seed`` a whole number >= 0.
+    force : bool
+        Write into ``out`` even if another command made it (``--force``).
 
     Returns
     -------
     CompareResult
+
+    Raises
+    ------
+    pkmcal.common.outputs.OutputFolderError
+        ``out`` belongs to another command (see ``force``); nothing is computed or written.
     """
     if (maps is None) == (machine is None):
         raise ValueError("give exactly one of --map and --machine")
     if evaluation not in EVALUATIONS:
         raise ValueError(f"--evaluation must be one of {', '.join(EVALUATIONS)}, got {evaluation!r}")
+    if seed is not None:
+        seed = whole(seed, "--seed", minimum=0, hint="the noise or k-fold seed")
     t0 = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = claim_output_folder(out, "compare", force=force)
     files: list[Path] = []
     if maps is not None:
         specs = maps if isinstance(maps, (list, tuple)) else [maps]

@@ -11,7 +11,9 @@
 - ``engraving_uncompensated.gcode``, ``engraving_compensated.gcode``: the engraving jobs;
 - ``compensation_<scheme>.json``: the fitted compensations (eq. 11), usable with ``Compensation.load``;
 - ``camera_intrinsics.json``: the camera calibration used for the x-y images;
-- ``sessions/``: the raw sessions (calibration scans and one verification run per scheme).
+- ``sessions/``: the raw sessions (calibration scans and one verification run per scheme);
+- ``.pkmcal-output.json``: the mark of a demo's results folder (:mod:`pkmcal.common.outputs`):
+  another command refuses to write into it, and the demo refuses another command's folder.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import pandas as pd
 
 from pkmcal.common.atomic import atomic_write
 from pkmcal.common.checks import positive, whole
+from pkmcal.common.outputs import claim_output_folder
 from pkmcal.compensation import Compensation
 from pkmcal.drivers.sim import open_sim_rig
 from pkmcal.errormap import table2_frame
@@ -92,14 +95,16 @@ def _camera_intrinsics(rig, out: Path, seed: int):
 def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: float | None = None,
              cycles: int | None = None, schemes=DEFAULT_SCHEMES, seed: int | None = None, xy: bool = True,
              keep_images: bool = False, resume: bool = False, progress: bool = True,
-             engrave: bool = True) -> DemoResult:
+             engrave: bool = True, force: bool = False) -> DemoResult:
     """Calibrate a simulated machine (z, then x and y) and verify it; write the results folder.
 
     Parameters
     ----------
     out : path
-        Results folder (created). A folder holding an earlier run is refused
-        unless ``resume=True``, which continues its sessions.
+        Results folder (created and marked as a demo's). A folder holding an
+        earlier run is refused unless ``resume=True``, which continues its
+        sessions; so is a folder that another command made, or one that is not
+        empty and unmarked, unless ``force=True``.
     machine : str or MachineSpec
         Preset name or TOML file.
     protocol : {"quick", "default", "paper"}
@@ -114,6 +119,18 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
     engrave : bool
         Also verify by engraving (needs ``xy``): a sheet engraved without and one with the best
         x-y compensation, scanned (simulated scanner at the protocol's resolution) and processed.
+    seed : int, optional
+        Noise seed (a whole number >= 0); default the machine's.
+    force : bool
+        Write into ``out`` even if another command made it (``--force``).
+
+    Raises
+    ------
+    pkmcal.common.outputs.OutputFolderError
+        ``out`` belongs to another command (see ``force``).
+    pkmcal.session.SessionMismatchError
+        On resume, a session of ``out`` was measured with another machine, seed or plan:
+        the message names the field.
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
@@ -123,12 +140,16 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
         p["verify_spacing"] = p["xy_verify_spacing"] = p["spacing"] / 2
     if cycles is not None:
         p["cycles"] = p["xy_cycles"] = whole(cycles, "--cycles", minimum=1)
+    if seed is not None:
+        seed = whole(seed, "--seed", minimum=0, hint="the seed of the simulated noise")
     out = Path(out)
     if (out / "sessions").exists() and not resume:
         raise FileExistsError(f"results folder '{out}' already holds a demo run; choose another --out, "
                               "or pass --resume to continue it")
     t0 = time.perf_counter()
     rig = open_sim_rig(machine, seed=seed)
+    # A results folder of an older pkmcal has no mark; its sessions/ tell it is a demo's.
+    claim_output_folder(out, "demo", force=force, legacy=lambda folder: (folder / "sessions").is_dir())
     spec = rig.world.spec
     xy = xy and rig.camera is not None
     settings = ZScanSettings(datum_touches=p["datum_touches"])

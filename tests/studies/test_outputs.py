@@ -1,0 +1,164 @@
+"""Results folders (issue 12, item 3): each command marks its folder and refuses another command's."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pkmcal.cli import main
+from pkmcal.common.outputs import MARKER, OutputFolderError, claim_output_folder, output_command
+from pkmcal.errormap import ErrorMap
+from pkmcal.studies.compare import run_compare
+from pkmcal.studies.demo import run_demo
+from pkmcal.workspace import CircularGrid
+
+COMMANDS = ("demo", "compare")
+
+
+def _bed_map(folder):
+    g = CircularGrid(60.0, 10.0)
+    p = g.points
+    n = len(p)
+    emap = ErrorMap("z", p, 0.05 * np.sin(p[:, 0] / 30) + 1e-3 * p[:, 1] / 60, np.zeros(n), np.ones(n, dtype=int),
+                    np.zeros(n, dtype=int), np.full(n, "", dtype=object), {"grid": g.to_dict()})
+    path = folder / "bed.csv"
+    emap.save(path)
+    return path
+
+
+def _made_by(folder, owner):
+    """A results folder as ``owner`` leaves it: marked, with a summary.md; None: an unmarked folder."""
+    if owner is None:
+        folder.mkdir(parents=True)
+    else:
+        claim_output_folder(folder, owner)
+    (folder / "summary.md").write_text(f"# the results of {owner}\n")
+    return (folder / "summary.md").read_bytes()
+
+
+def _argv(command, out, extra=()):
+    if command == "demo":
+        return ["demo", "--quick", "--no-xy", "--no-engraving", "--no-progress", "--out", str(out), *extra]
+    return ["compare", "--map", str(out.parent / "bed.csv"), "--schemes", "cubic", "--no-progress",
+            "--out", str(out), *extra]
+
+
+# ---------------------------------------------------------------- the rules
+
+
+def test_a_new_or_empty_folder_is_claimed_and_marked(tmp_path):
+    for folder in (tmp_path / "new" / "deep", tmp_path / "empty"):
+        if folder.name == "empty":
+            folder.mkdir()
+        assert claim_output_folder(folder, "compare") == folder
+        marker = json.loads((folder / MARKER).read_text())
+        assert marker["format"] == "pkmcal-output" and marker["command"] == "compare" and marker["pkmcal"]
+        assert output_command(folder) == "compare"
+        claim_output_folder(folder, "compare")            # its own again: fine
+    with pytest.raises(FileExistsError, match="is a file"):
+        claim_output_folder(tmp_path / "empty" / MARKER, "demo")
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("owner", ["demo", "compare", "study", None])
+def test_a_folder_of_another_command_is_refused_unless_forced(tmp_path, command, owner):
+    folder = tmp_path / "out"
+    summary = _made_by(folder, owner)
+    if owner == command:
+        claim_output_folder(folder, command)
+        return
+    with pytest.raises(OutputFolderError) as err:
+        claim_output_folder(folder, command)
+    msg = str(err.value)
+    assert str(folder) in msg and "--force" in msg and f"`pkmcal {command}`" in msg
+    assert (f"`pkmcal {owner}`" in msg) if owner else ("not empty (summary.md)" in msg)
+    assert err.value.owner == owner and isinstance(err.value, FileExistsError)
+    assert (folder / "summary.md").read_bytes() == summary
+    assert output_command(folder) == owner
+    claim_output_folder(folder, command, force=True)
+    assert output_command(folder) == command and (folder / "summary.md").read_bytes() == summary
+
+
+@pytest.mark.parametrize("marker", [b"", b"{", b"[1]", b'{"format": "x", "command": "demo"}', b"\xff\xfe"])
+def test_a_damaged_marker_counts_as_no_marker(tmp_path, marker):
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / MARKER).write_bytes(marker)
+    assert output_command(folder) is None
+    with pytest.raises(OutputFolderError, match="not empty"):
+        claim_output_folder(folder, "compare")
+
+
+def test_an_unmarked_folder_its_command_recognises_is_taken_back(tmp_path):
+    folder = tmp_path / "old_demo"
+    (folder / "sessions").mkdir(parents=True)
+    claim_output_folder(folder, "demo", legacy=lambda f: (f / "sessions").is_dir())
+    assert output_command(folder) == "demo"
+
+
+# ---------------------------------------------------------------- the commands
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("owner", [c for c in COMMANDS] + [None])
+def test_every_command_refuses_another_commands_folder_and_writes_nothing(tmp_path, capsys, command, owner):
+    _bed_map(tmp_path)
+    out = tmp_path / "out"
+    summary = _made_by(out, owner)
+    if owner == command:
+        pytest.skip("its own folder: written as before (tested with each command)")
+    before = sorted(p.name for p in out.iterdir())
+    assert main(_argv(command, out)) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "--force" in err and "Traceback" not in err
+    assert sorted(p.name for p in out.iterdir()) == before
+    assert (out / "summary.md").read_bytes() == summary
+
+
+def test_compare_onto_a_demo_folder_is_refused_and_forced_writes(tmp_path, capsys):
+    """The issue's example: ``pkmcal compare --out`` onto a demo's results folder."""
+    _bed_map(tmp_path)
+    out = tmp_path / "demo_out"
+    summary = _made_by(out, "demo")
+    (out / "sessions").mkdir()
+    assert main(_argv("compare", out)) == 2
+    assert "holds the results of `pkmcal demo`" in capsys.readouterr().err
+    assert (out / "summary.md").read_bytes() == summary
+    assert main(_argv("compare", out, ["--force"])) == 0
+    assert (out / "summary.md").read_bytes() != summary and (out / "results.csv").is_file()
+    assert output_command(out) == "compare" and (out / "sessions").is_dir()
+    # and compare into its own folder again, as before
+    assert main(_argv("compare", out)) == 0
+
+
+def test_compare_marks_its_folder_and_the_demo_refuses_it(tmp_path, capsys):
+    _bed_map(tmp_path)
+    out = tmp_path / "cmp"
+    assert main(_argv("compare", out)) == 0
+    assert output_command(out) == "compare"
+    capsys.readouterr()
+    for extra in ([], ["--resume"]):
+        assert main(_argv("demo", out, extra)) == 2
+        assert "holds the results of `pkmcal compare`" in capsys.readouterr().err
+    assert not (out / "sessions").exists()
+
+
+def test_run_demo_and_run_compare_refuse_before_any_work(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    _made_by(out, "study")
+    for call in (lambda: run_demo(out, protocol="quick", xy=False, progress=False),
+                 lambda: run_compare(out, maps=str(_bed_map(tmp_path)), schemes="cubic")):
+        with pytest.raises(OutputFolderError, match="`pkmcal study`"):
+            call()
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "summary.md"]
+
+
+@pytest.mark.parametrize("seed", ["-1", "-2053"])
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_negative_seed_names_the_option_and_writes_nothing(tmp_path, capsys, command, seed):
+    _bed_map(tmp_path)
+    out = tmp_path / "out"
+    assert main(_argv(command, out, ["--seed", seed])) == 2
+    err = capsys.readouterr().err
+    assert f"--seed must be a whole number >= 0" in err and f"got {seed}" in err
+    assert not out.exists()
