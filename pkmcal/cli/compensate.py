@@ -6,6 +6,7 @@ import hashlib
 import sys
 from pathlib import Path
 
+from pkmcal.common.paths import check_output
 from pkmcal.compensation import Compensation
 from pkmcal.export.gcode import compensate_file
 
@@ -27,15 +28,19 @@ def _load_map(path, xy_only: bool):
 
 
 def _compensate(args) -> int:
+    # Before anything is read: the output must be neither the job nor the map (by any path).
+    check_output(args.output, args.input, args.map, what="output")
     try:
         comp, label = _load_map(args.map, args.xy_only)
         report = compensate_file(args.input, args.output, comp, map_label=label, tolerance=args.tolerance,
                                  extrapolate=args.extrapolate, arcs=args.arcs, home_position=args.home,
-                                 bare_g92=args.bare_g92)
+                                 bare_g92=args.bare_g92, dialect=args.dialect)
     except (FileNotFoundError, ValueError):
         raise
-    except OSError as exc:  # permissions, a directory given as a file, a full disk
-        raise ValueError(f"{exc.filename or args.input}: {exc.strerror or exc}; nothing was written") from None
+    except OSError as exc:  # reading the job or the map: no permission, a folder given as a file
+        # (errors while writing come as ValueErrors naming the output, from compensate_file)
+        raise ValueError(f"{exc.filename or args.input}: cannot read it: {exc.strerror or exc}; nothing was "
+                         "written") from None
     print(report.summary())
     if report.uncompensated:
         print(f"warning: {report.uncompensated} move(s) were written unchanged (not compensated) because the "
@@ -66,6 +71,10 @@ def add_parser(sub) -> None:
     p.add_argument("--home", nargs=3, type=float, metavar=("X", "Y", "Z"),
                    help="machine position after G28 [mm] (e.g. 0 0 300 on a delta); default: unknown, so "
                         "moves are compensated from the first one that gives X, Y and Z")
+    p.add_argument("--dialect", choices=["marlin", "grbl"], default=None,
+                   help="firmware whose reading of a line with several commands to follow (T1 G1 X10, "
+                        "G91 G1 X10): marlin runs only the first command word, grbl every word; default: refuse "
+                        "the lines the two read differently")
     p.add_argument("--bare-g92", choices=["refuse", "zero", "ignore"], default="refuse",
                    help="meaning of a G92 without axes: refuse (default; firmwares disagree), zero all axes, "
                         "or ignore it (Marlin 2.x)")

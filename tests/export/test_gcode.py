@@ -126,7 +126,7 @@ def test_iter_moves_absolute_relative_case_and_no_spaces():
 
 
 def test_line_numbers_checksums_and_comments_are_parsed():
-    ms = list(iter_moves(["N10 G1 X1 Y2 Z3*57\n", "N11 G1 X4 (move) Y5 ; done\n", "N12 G1 X6*99 ; c\n"]))
+    ms = list(iter_moves(["N10 G1 X1 Y2 Z3*82\n", "N11 G1 X4 (move) Y5 ; done\n", "N12 G1 X6*85 ; c\n"]))
     np.testing.assert_allclose([m.end for m in ms], [[1, 2, 3], [4, 5, 3], [6, 5, 3]])
 
 
@@ -197,7 +197,7 @@ def test_arcs_in_both_forms_and_directions():
 
 PASS_LINES = ["; a comment with ünïcödé\n", "M104 S200 ; heat\r\n", "T0\n", "   \n", "\n", "(paren comment)\n",
               "M117 Hello 1.2.3 (x\n", "G4 P100\n", "G21\n", "M107\n", "G1 F1200\n", "G1 E-1.5 F2400\n",
-              "G92 E0\n", "M83\n", "G90\n", "@pause\n", "$H\n", "G28\n", "N5 M105*30\n", "M110 N7\n"]
+              "G92 E0\n", "M83\n", "G90\n", "@pause\n", "$H\n", "G28\n", "N5 M105*34\n", "M110 N7\n"]
 
 
 def test_pass_through_lines_are_byte_identical():
@@ -344,7 +344,7 @@ def test_line_numbers_are_renumbered_with_checksums():
 
 
 def test_m110_restarts_the_numbering():
-    job = ["N1 G1 X-100 Y0 Z1*0\n", "N2 G1 X100 Y5\n", "M110 N10\n", "N11 M105\n", "N12 G1 X0 Y0\n"]
+    job = ["N1 G1 X-100 Y0 Z1*79\n", "N2 G1 X100 Y5\n", "M110 N10\n", "N11 M105\n", "N12 G1 X0 Y0\n"]
     out = body("".join(compensate_lines(job, CURVY)))
     i = out.index("M110 N10\n")
     assert i > 2 and out[i + 1] == "N11 M105\n" and out[i + 2].startswith("N12 G1")
@@ -641,3 +641,256 @@ def test_cli_compensate(tmp_path, capsys):
     end = next(iter_moves(lines_of(text))).end
     np.testing.assert_allclose(end, [c[0], c[1], 1.0], atol=0.6e-4)            # x, y compensated, z as asked
     assert text.splitlines()[-1] == "G1 Z3.0"
+
+
+# -- bad input that was read quietly (issue 12) ------------------------------------
+
+
+def _cs(text):
+    x = 0
+    for b in text.encode():
+        x ^= b
+    return x
+
+
+@pytest.mark.parametrize("term", ["", "\n", "\r\n", "\r"])
+@pytest.mark.parametrize("first", ["G1 X10 Y10 Z5", "\ufeffG1 X10 Y10 Z5", f"N7 G1 X10 Y10 Z5*{_cs('N7 G1 X10 Y10 Z5')}",
+                                   "G1 X10 Y10 Z5 ; a move", "%"])
+def test_a_one_line_job_keeps_its_move_out_of_the_header(first, term):
+    rep = CompensateReport()
+    out = "".join(compensate_lines([first + term], CURVY, report=rep))
+    lines = out.splitlines(keepends=True)
+    assert lines[0].lstrip("\ufeff").startswith(HEADER_TAG if first != "%" else "%")
+    head = [ln for ln in lines if "pkmcal" in ln and ln.lstrip("\ufeff%").startswith(";")]
+    assert len(head) == 2 and all(ln.endswith(term or "\n") for ln in head)
+    assert all("G1" not in ln for ln in head)
+    if first == "%":
+        assert lines[0] == "%" + (term or "\n") and rep.moves == 0
+        return
+    assert rep.moves == rep.compensated == 1
+    move = [ln for ln in lines if "G1" in ln]
+    assert len(move) == 1 and move[0].endswith(term) and not move[0].startswith(";")
+    np.testing.assert_allclose(next(iter_moves(move)).end, CURVY.command_from_physical([10, 10, 5]), atol=1e-4)
+
+
+def test_a_one_line_file_without_final_newline(tmp_path, capsys):
+    mp = tmp_path / "cal.json"
+    CURVY.save(mp)
+    src = tmp_path / "one.gcode"
+    src.write_bytes(b"G1 X10 Y10 Z5")
+    assert main(["compensate", str(src), "-o", str(tmp_path / "one.out"), "--map", str(mp)]) == 0
+    assert "1 of 1 moves compensated" in capsys.readouterr().out
+    text = (tmp_path / "one.out").read_text()
+    assert text.count("\n") == 2 and text.splitlines()[2].startswith("G1 X10.") and not text.endswith("\n")
+
+
+@pytest.mark.parametrize("line,why", [
+    ("N2 G1 X50 Y10 Z5*7", "does not match"),                            # the example of the issue
+    (f"N2 G1 X50 Y10 Z5*{_cs('N2 G1 X50 Y10 Z5') ^ 1}", "does not match"),
+    (f"N2 M105*{_cs('N2 M105') ^ 64}", "does not match"),                 # a line passed through
+    (f"N2 G92 E0*{_cs('N2 G92 E0') ^ 3}", "does not match"),
+    (f"N2 G1 X5 (c) Y1*{_cs('N2 G1 X5 Y1')}", "does not match"),          # the comment is part of the line
+    (f"N2 G1 X50 Y10 Z5*{_cs('N2 G1 X50 Y10 Z5')} ; ok*{_cs('N2 G1 X50 Y10 Z5') ^ 5}", None),
+    (f"G1 X50 Y10 Z5*{_cs('G1 X50 Y10 Z5') ^ 9}", "does not match"),     # no line number
+    ("N2 G1 X50 Y10 Z5*abc", "not a number"), ("N2 G1 X50 Y10 Z5*", "not a number"),
+    ("N2 G1 X50 Y10 Z5*300", "not a number"), ("N2 G1 X50 Y10 Z5*7 G1 X1", "not a number"),
+    ("N2 G1 X50 Y10 Z5*１２", "not a number")])
+def test_a_wrong_checksum_is_refused_never_resigned(line, why):
+    job = [f"N1 G1 X0 Y0 Z5*{_cs('N1 G1 X0 Y0 Z5')}\n", line + "\n", "G1 X1 Y1\n"]
+    if why is None:                                                      # a checksum inside a comment is text
+        assert "; ok*" in "".join(compensate_lines(job, CURVY))
+        return
+    with pytest.raises(GcodeError, match=why) as e:
+        "".join(compensate_lines(job, CURVY, source="job.gcode"))
+    assert e.value.line == 2 and str(e.value).startswith("job.gcode, line 2:")
+    assert why != "does not match" or "never re-signs" in str(e.value)
+    with pytest.raises(GcodeError):
+        list(iter_moves(job))
+
+
+def test_good_checksums_pass_and_a_comment_before_the_star_counts():
+    text = "N3 G1 X5 (note) Y1"
+    out = "".join(compensate_lines([f"N1 G1 X0 Y0 Z5*{_cs('N1 G1 X0 Y0 Z5')}\n", f"{text}*{_cs(text)}\n"], IDENTITY))
+    assert out.count("*") == 2
+
+
+# Lines that Marlin reads as another command (or as no command) and grbl as a move.
+MIXED = {
+    "T1 G1 X10 Y5": (None, (10, 5)), "S500 G1 X10 Y5": (None, (10, 5)), "M3 S500 G1 X10 Y5": (None, (10, 5)),
+    "M4 G0 X10 Y5": (None, (10, 5)), "M5 X10 Y5": (None, (10, 5)), "G91 G1 X10 Y5": (None, (10, 5)),
+    "G91 X10 Y5": (None, (10, 5)), "G4 G0 X10": (None, "refused"), "G1 X10 Y5 M3": ((10, 5), (10, 5)),
+    "G1 X10 Y5 T1": ((10, 5), (10, 5)), "E1 G1 X10 Y5": ("refused", (10, 5)), "X10 G1 Y5": ("refused", (10, 5)),
+    "F900 G1 X10 Y5": ("refused", (10, 5)),
+}
+
+
+@pytest.mark.parametrize("line", list(MIXED))
+def test_a_line_firmwares_read_differently_is_refused_by_default(line):
+    job = ["G1 X0 Y0 Z1\n", "G91\n", line + "\n", "G1 X1 Y1\n"]
+    with pytest.raises(GcodeError) as e:
+        "".join(compensate_lines(job, IDENTITY, source="job.gcode"))
+    assert e.value.line == 3 and "job.gcode, line 3" in str(e.value)
+    msg = str(e.value)
+    assert "separate lines" in msg or ("--dialect" in msg and ("Marlin" in msg and "grbl" in msg))
+
+
+@pytest.mark.parametrize("dialect", ["marlin", "grbl"])
+@pytest.mark.parametrize("line", list(MIXED))
+def test_a_line_firmwares_read_differently_follows_the_dialect(line, dialect):
+    """Under G91 a hidden move would shift every later relative move: the next move lands where the
+    dialect's firmware would put it."""
+    want = MIXED[line][0 if dialect == "marlin" else 1]
+    job = ["G1 X0 Y0 Z1\n", "G91\n", line + "\n", "G1 X1 Y1\n"]
+    if want == "refused":
+        with pytest.raises(GcodeError) as e:
+            "".join(compensate_lines(job, CURVY, dialect=dialect))
+        assert e.value.line == 3
+        return
+    rep = CompensateReport()
+    out = "".join(compensate_lines(job, CURVY, dialect=dialect, report=rep))
+    last = list(iter_moves(body(out), dialect=dialect))[-1].end
+    if want is None:                         # Marlin does not move there; the line passes unchanged
+        assert line + "\n" in body(out) and rep.moves == 2
+        target = [1, 1, 1]
+    else:
+        assert rep.moves == rep.compensated == 3
+        target = [want[0] + 1, want[1] + 1, 1]
+    np.testing.assert_allclose(last, CURVY.command_from_physical(target), atol=2e-4)
+
+
+def test_lines_firmwares_read_alike_are_unchanged():
+    """A mode that changes nothing, several modes, a text message, configuration words: as before."""
+    job = ("G90 G21\nG17 G94\nG1 X0 Y0 Z1\nG0 G90 X10 Y10\nM117 G1 X10 now\nM92 X80 Y80\nM104 S200 T1\n"
+           "M118 G0 done\nT0\n")
+    out = comp_text(job, IDENTITY)
+    for ln in ("G90 G21\n", "G17 G94\n", "M117 G1 X10 now\n", "M92 X80 Y80\n", "M104 S200 T1\n", "T0\n"):
+        assert ln in out
+    assert "G90\nG0 X10.0 Y10.0\n" in out
+    with pytest.raises(ValueError, match="dialect"):
+        comp_text(job, IDENTITY, dialect="reprap")
+
+
+@pytest.mark.parametrize("line", ["$J=G91 X10 F100", "/G1 X10", "/ G0 Y5"])
+def test_a_jog_or_block_delete_with_move_words_is_refused(line):
+    with pytest.raises(GcodeError) as e:
+        comp_text(f"G1 X0 Y0 Z1\n{line}\n", dialect="grbl")
+    assert e.value.line == 2
+
+
+@pytest.mark.parametrize("word,why", [
+    ("X1e308", "exponent"), ("X1E3", "exponent"), ("X1.5e-3", "exponent"), ("X10E5", "exponent"),
+    ("Y2e+1", "exponent"), ("F1000E2", "exponent"), ("E1e3", "exponent"), ("X.5e1", "exponent"),
+    ("X１０", "non-ASCII"), ("X١٠", "non-ASCII"), ("X1\u00a0", "non-ASCII"), ("Z5\u2009", "non-ASCII"),
+    ("X1\x0c", "malformed"), ("X\x0b1", "malformed"), ("X1_0", "malformed"), ("X1.2.3", "malformed"),
+    ("X--1", "malformed"), ("X+-1", "malformed"), ("X.", "malformed"), ("X-", "malformed"), ("X1-", "malformed"),
+    ("Xnan", "no number"), ("Xinf", "no number"), ("Rnan", "no number"), ("X", "no number"), ("Fnan", "no number"),
+    ("YZ1", "no number")])
+def test_every_malformed_number_is_refused_naming_it(word, why):
+    # (the lines are given as a list: str.splitlines would cut at \x0b and \x0c, which no firmware does)
+    line = f"G2 Y5 I0 J2.5 {word} F100\n" if word.startswith("R") else f"G1 {word} F100\n"
+    with pytest.raises(GcodeError, match=why) as e:
+        "".join(compensate_lines(["G1 X0 Y0 Z1\n", line], CURVY, source="job.gcode"))
+    assert e.value.line == 2
+    assert "line number" not in str(e.value) and "smaller than half" not in str(e.value)
+
+
+@pytest.mark.parametrize("line", ["G１ X1", "M８３", "N１ G1 X1", "G1 X1 F１"])
+def test_non_ascii_digits_in_commands_are_refused(line):
+    with pytest.raises(GcodeError, match="ASCII") as e:
+        comp_text(f"G1 X0 Y0 Z1\n{line}\n", dialect="grbl")
+    assert e.value.line == 2
+
+
+@pytest.mark.parametrize("words", ["X0E5", "X0.0e7 Y1", "Y5E0.5", "X1 E5"])
+def test_an_exponent_that_changes_nothing_is_read_as_the_next_word(words):
+    ms = list(iter_moves(["G1 X0 Y0 Z1\n", f"G1 {words}\n"]))
+    assert ms[-1].end[0] in (0.0, 1.0)
+
+
+@pytest.mark.parametrize("words", ["X1 E1 E50", "X1 F1 F2", "X1 S1 S2", "Y5 I0 J2.5 I1", "Y5 R3 R4", "X1 X2",
+                                   "X1 P1 P2", "Y1 y2"])
+def test_every_duplicated_word_is_refused(words):
+    cmd = "G2" if ("I" in words or "R" in words) else "G1"
+    with pytest.raises(GcodeError, match="twice") as e:
+        comp_text(f"G1 X0 Y0 Z1\n{cmd} {words}\n")
+    assert e.value.line == 2
+
+
+@pytest.mark.parametrize("job,line", [
+    ("G1 X0 Y0 Z99999999\n", 1), ("G1 X20000 Y0 Z1\n", 1), ("G1 X0 Y-10001 Z1\n", 1),
+    ("G1 X0 Y0 Z1\nG91\nG1 Z5000\nG1 Z5001\n", 4), ("G92 Z100000\n", 1), ("G1 X0 Y0 Z1\nG92 X-20000\nG1 X1\n", 2),
+    ("G1 X0 Y0 Z1\nG92 X0\nG1 X-5000\nG1 X-10001\n", 4), ("G1 X0 Y0 Z1\nG2 X0 Y0 I20000 J0\n", 2),
+    ("G1 X0 Y0 Z1 E10000000000\n", 1), ("G1 Z20000\n", 1), ("G92 E2000000000\n", 1)])
+def test_coordinates_beyond_the_limit_are_refused(job, line):
+    with pytest.raises(GcodeError, match=r"beyond ±") as e:
+        comp_text(job, extrapolate=True)
+    assert e.value.line == line
+    with pytest.raises(GcodeError, match=r"beyond ±"):
+        list(iter_moves(lines_of(job)))
+
+
+def test_coordinates_up_to_the_limit_pass():
+    out = comp_text("G1 X0 Y0 Z9999\nG1 Z-9999\n", IDENTITY)
+    assert "Z9999.0" in out and "Z-9999.0" in out
+
+
+@pytest.mark.parametrize("line", ["G28 X", "G28 X Y Z", "G28 X0", "G29 X Y", "G30 Z"])
+def test_homing_takes_axes_without_numbers(line):
+    rep = CompensateReport()
+    out = body(comp_text(f"G1 X0 Y0 Z1\n{line}\nG1 X5 Y5 Z5\n", report=rep))
+    assert out[1] == line + "\n" and rep.moves == rep.compensated == 2
+
+
+def test_a_cr_only_file_is_read_line_by_line(tmp_path):
+    src = tmp_path / "cr.gcode"
+    src.write_bytes(b"G1 X0 Y0 Z1\rG1 X10 Y10\rM5\r")
+    rep = compensate_file(src, tmp_path / "cr.out", IDENTITY)
+    out = (tmp_path / "cr.out").read_bytes()
+    assert rep.lines == 3 and rep.compensated == 2
+    assert out.endswith(b"G1 X10.0 Y10.0\rM5\r") and b"\n" not in out
+    with pytest.raises(GcodeError, match="carriage return") as e:          # a CR inside a line given as one
+        list(compensate_lines(["G1 X0 Y0 Z1\n", "G1 X1\rG1 X2\n"], IDENTITY))
+    assert e.value.line == 2 and "two motion" not in str(e.value)
+
+
+def test_a_broken_compensation_is_named_as_such(tmp_path):
+    mp = tmp_path / "cal.json"
+    CURVY.save(mp)
+    d = __import__("json").loads(mp.read_text())
+    d["fitters"]["x"]["coefficients"][0] = float("nan")
+    mp.write_text(__import__("json").dumps(d))
+    src = tmp_path / "job.gcode"
+    src.write_text("G1 X0 Y0 Z1\nG1 X10 Y10\n")
+    with pytest.raises(ValueError, match="NaN or infinite coefficients") as e:
+        compensate_file(src, tmp_path / "out.gcode", mp)
+    assert "cal.json" in str(e.value) and "keep the job inside" not in str(e.value)
+    assert not (tmp_path / "out.gcode").exists()
+
+
+def test_a_full_disk_names_the_output_not_the_input(tmp_path, monkeypatch):
+    src = tmp_path / "job.gcode"
+    src.write_text("G1 X0 Y0 Z1\nG1 X10 Y10\n")
+    dst = tmp_path / "out.gcode"
+
+    def fsync(fd):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(os, "fsync", fsync)
+    with pytest.raises(ValueError, match="No space left") as e:
+        compensate_file(src, dst, IDENTITY)
+    assert str(e.value).startswith(f"{dst}: cannot write the compensated job") and str(src) + ":" not in str(e.value)
+    assert not dst.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["job.gcode"]
+
+
+@pytest.mark.parametrize("how", ["map", "map symlink", "map hard link", "folder"])
+def test_the_output_may_not_be_the_map_or_a_folder(tmp_path, how):
+    mp = tmp_path / "cal.json"
+    IDENTITY.save(mp)
+    src = tmp_path / "job.gcode"
+    src.write_text("G1 X0 Y0 Z1\n")
+    before = mp.read_bytes()
+    dst = {"map": lambda: mp, "map symlink": lambda: (tmp_path / "l").symlink_to(mp) or tmp_path / "l",
+           "map hard link": lambda: os.link(mp, tmp_path / "h") or tmp_path / "h",
+           "folder": lambda: (tmp_path / "d").mkdir() or tmp_path / "d"}[how]()
+    with pytest.raises(GcodeError, match="existing folder" if how == "folder" else "the output is the input file"):
+        compensate_file(src, dst, mp)
+    assert mp.read_bytes() == before

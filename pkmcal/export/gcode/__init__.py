@@ -53,15 +53,22 @@ Conventions of the rewriter (each one is a decision; the README lists them):
   last piece carries the original value).
 - **Line numbers and checksums.** If the job carries ``N`` line numbers, every
   line that a split adds is numbered too and the following numbers are shifted;
-  checksums (``*nn``) are recomputed on every line whose text changed (the
-  rest are byte-identical). M110 resets the shift.
+  every input checksum (``*nn``) is checked, and a line whose checksum does not
+  match is refused (never signed anew); checksums are recomputed on every line
+  whose text changed (the rest are byte-identical). M110 resets the shift.
+- **Lines with several commands** (``T1 G1 X10``, ``G91 G1 X10``): Marlin runs
+  the first command word only, grbl every word; ``dialect`` chooses, and by
+  default a line the two read differently is refused (see the interpreter).
+- **Numbers** are ASCII decimals; an exponent that changes the number (``X1e3``),
+  other digits (``X１０``), a word given twice and coordinates beyond
+  :data:`~pkmcal.export.gcode.interpreter.COORDINATE_LIMIT` are refused.
 - **Arcs** (G2/G3, centre I/J or radius R, plane G17 only) are turned into
   compensated G1 segments within the tolerance (``arcs="segment"``) or refused.
 - **Refused with the file name and line number:** G20 (inches), G18/G19 arcs,
   G93 inverse-time feed, work coordinate systems (G53, G55-G59, G10 L...),
   G5/G6, cutter/tool-length compensation (G41/G42/G43), M206/M428 home
   offsets, targets outside the calibrated region (unless ``extrapolate``),
-  binary files, malformed numbers, an already compensated file.
+  binary files, malformed numbers, wrong checksums, an already compensated file.
 - **Output precision:** coordinates with ``decimals`` (default 4: 0.1 um).
 
 A header comment names the map (file name and sha256) and the tolerance.
@@ -77,10 +84,10 @@ The package holds three modules; imports run one way, the last two use the first
 Import the public names from here (``from pkmcal.export.gcode import compensate_file``).
 """
 
-from pkmcal.export.gcode.interpreter import GcodeError, GcodeState, Move, iter_moves
+from pkmcal.export.gcode.interpreter import COORDINATE_LIMIT, DIALECTS, GcodeError, GcodeState, Move, iter_moves
 from pkmcal.export.gcode.rewrite import (DEFAULT_TOLERANCE, HEADER_TAG, CompensateReport, compensate_file,
                                          compensate_lines)
 from pkmcal.export.gcode.run import run_gcode
 
 __all__ = ["GcodeError", "GcodeState", "Move", "CompensateReport", "compensate_lines", "compensate_file",
-           "iter_moves", "run_gcode", "DEFAULT_TOLERANCE", "HEADER_TAG"]
+           "iter_moves", "run_gcode", "DEFAULT_TOLERANCE", "HEADER_TAG", "DIALECTS", "COORDINATE_LIMIT"]

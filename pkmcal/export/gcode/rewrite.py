@@ -14,6 +14,7 @@ import hashlib
 import json
 import math
 import os
+import re
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ import numpy as np
 
 from pkmcal.common.atomic import atomic_open
 from pkmcal.common.checks import finite, whole
+from pkmcal.common.paths import OutputPathError, check_output, writing
 from pkmcal.compensation import Compensation
 from pkmcal.export.gcode.interpreter import (KIND_MOVE, KIND_PASS, KIND_SET_POSITION, GcodeError, GcodeState,
                                              ParsedLine, arc_pieces, count_decimals, split_terminator)
@@ -36,8 +38,6 @@ HEADER_TAG = "; pkmcal compensate:"
 
 
 @dataclass
-
-
 class CompensateReport:
     """What :func:`compensate_lines` / :func:`compensate_file` did.
 
@@ -173,7 +173,8 @@ def _refine(paths: _Paths, C0: np.ndarray, C1: np.ndarray, init: np.ndarray, com
         if not finite.all():
             raise GcodeError(source, int(lines[pm[np.flatnonzero(~finite)[0]]]),
                              "the compensation gives no finite command along this move: its maps do not "
-                             "cover the path; keep the job inside the region")
+                             "cover the path (keep the job inside the region), or the compensation holds NaN "
+                             "or infinite coefficients (compute or load it again)")
         dev = _chord_deviation(Ca, Cb, Ct)
         ok = dev <= tol
         acc.append((pm[ok], tb[ok], Cb[ok], dev[ok]))
@@ -247,7 +248,7 @@ def _describe_compensation(compensation) -> str:
 
 class _Compensator:
     def __init__(self, compensation, *, tolerance, extrapolate, arcs, home_position, bare_g92, source, header,
-                 map_label, chunk_lines, decimals, max_segments, report):
+                 map_label, chunk_lines, decimals, max_segments, report, dialect=None):
         if not callable(getattr(compensation, "command_from_physical", None)):
             raise TypeError("compensation must have a command_from_physical(targets, extrapolate=...) method "
                             f"(e.g. a pkmcal.compensation.Compensation), got {type(compensation).__name__}")
@@ -261,7 +262,8 @@ class _Compensator:
         self.tol = tol
         self.extrapolate = bool(extrapolate)
         self.region = getattr(compensation, "region", None)
-        self.state = GcodeState(source=source, home_position=home_position, bare_g92=bare_g92, arcs=arcs)
+        self.state = GcodeState(source=source, home_position=home_position, bare_g92=bare_g92, arcs=arcs,
+                                dialect=dialect)
         self.source = str(source)
         self.header = header
         self.map_label = map_label if map_label is not None else _describe_compensation(compensation)
@@ -276,6 +278,14 @@ class _Compensator:
         self.target = (tol - 0.5 * math.sqrt(3.0) * resolution) * 0.95
         self.rep = report if report is not None else CompensateReport()
         self.rep.source, self.rep.map, self.rep.tolerance = self.source, self.map_label, tol
+        if self.region is not None:
+            # A broken map (NaN or infinite coefficients) is named as such before any line is read.
+            cx, cy = self.region.center
+            c = self._command(np.array([[cx, cy, 0.0]]))
+            if not np.isfinite(c).all():
+                raise ValueError(f"the compensation {self.map_label} gives no finite command at the centre of its "
+                                 f"region (x={cx:g}, y={cy:g}) mm: it holds NaN or infinite coefficients (a "
+                                 "damaged file or a failed fit); compute or load the compensation again")
         self.start_ok = False                 # the controller is at the compensated current position
         self.prevC = None                     # that compensated position (3,) [mm]
         # Controller side, in units of 10^-decimals mm: its commanded machine
@@ -293,6 +303,15 @@ class _Compensator:
             return np.asarray(self.comp.command_from_physical(pts, extrapolate=self.extrapolate), dtype=float)
         except ValueError as exc:
             raise GcodeError(self.source, None, f"the compensation refused a target: {exc}") from None
+
+    def _why_not_finite(self, x: float, y: float) -> str:
+        """Why the compensation gave NaN or infinity at (x, y) [mm], and what to do."""
+        reg = self.region
+        if reg is not None and not bool(reg.contains(np.array([x, y]))):
+            return "its maps do not cover that point; keep the job inside the region"
+        where = "inside its calibrated region" if reg is not None else "there"
+        return (f"the point is {where}, so the compensation itself is broken (NaN or infinite coefficients in "
+                "its file, or a failed fit): compute or load the compensation again")
 
     def _check_region(self, mv) -> None:
         reg = self.region
@@ -371,16 +390,17 @@ class _Compensator:
         if not self.header:
             return None
         body, term = split_terminator(text)
-        term = term or ""
         bom = ""
         if body.startswith("\ufeff"):
             bom, body = "\ufeff", body[1:]
             text = text[1:]
-        head = self._header_text(term if term else "")
+        # The header lines end as the first line does; a file of one line without a final
+        # newline still needs one after them, or its line would become part of the comment.
+        head = self._header_text(term or "\n")
         if bom:
             head[0] = bom + head[0]
         if body.strip() == "%":
-            return [text] + head, ""
+            return [text + ("" if term else "\n")] + head, ""
         return head, text
 
     def _pass1_move(self, no, rec, mv, chunk, moves):
@@ -420,7 +440,7 @@ class _Compensator:
             x, y, z = moves[i][0].end
             raise GcodeError(self.source, moves[i][0].line,
                              f"the compensation gives no finite command for the target (x={x:.4f}, y={y:.4f}, "
-                             f"z={z:.4f}) mm: its maps do not cover that point; keep the job inside the region")
+                             f"z={z:.4f}) mm: {self._why_not_finite(x, y)}")
         ok = np.array([s for _, s in moves], dtype=bool)
         is_arc = np.array([mv.arc != 0 for mv, _ in moves], dtype=bool)
         # Start of a move at a compensated point: the previous compensated end.
@@ -617,7 +637,8 @@ def compensate_lines(lines: Iterable[str], compensation, *, tolerance: float = D
                      extrapolate: bool = False, arcs: str = "segment", home_position=None,
                      bare_g92: str = "refuse", source: str = "<lines>", header: bool = True,
                      map_label: str | None = None, report: CompensateReport | None = None,
-                     chunk_lines: int = 50_000, decimals: int = 4, max_segments: int = 100_000) -> Iterator[str]:
+                     chunk_lines: int = 50_000, decimals: int = 4, max_segments: int = 100_000,
+                     dialect: str | None = None) -> Iterator[str]:
     """Rewrite the moves of a G-code program through a compensation.
 
     Parameters
@@ -655,6 +676,10 @@ def compensate_lines(lines: Iterable[str], compensation, *, tolerance: float = D
         Decimals of the written coordinates (4: 0.1 um).
     max_segments : int
         Refuse a move that needs more segments than this.
+    dialect : {None, "marlin", "grbl"}
+        How a line with several commands (``T1 G1 X10``, ``G91 G1 X10``) is read: None refuses
+        a line that Marlin and grbl read differently; ``"marlin"`` follows only its first
+        command word, ``"grbl"`` every word (see :class:`~pkmcal.export.gcode.GcodeState`).
 
     Yields
     ------
@@ -668,7 +693,7 @@ def compensate_lines(lines: Iterable[str], compensation, *, tolerance: float = D
     comp = _Compensator(compensation, tolerance=tolerance, extrapolate=extrapolate, arcs=arcs,
                         home_position=home_position, bare_g92=bare_g92, source=source, header=header,
                         map_label=map_label, chunk_lines=chunk_lines, decimals=decimals,
-                        max_segments=max_segments, report=report)
+                        max_segments=max_segments, report=report, dialect=dialect)
     return _flatten(comp.run(lines))
 
 
@@ -679,39 +704,51 @@ def _flatten(blocks) -> Iterator[str]:
 
 def _make_compensator(compensation, report, *, tolerance=DEFAULT_TOLERANCE, extrapolate=False, arcs="segment",
                       home_position=None, bare_g92="refuse", source="<lines>", header=True, map_label=None,
-                      chunk_lines=50_000, decimals=4, max_segments=100_000) -> _Compensator:
+                      chunk_lines=50_000, decimals=4, max_segments=100_000, dialect=None) -> _Compensator:
     return _Compensator(compensation, tolerance=tolerance, extrapolate=extrapolate, arcs=arcs,
                         home_position=home_position, bare_g92=bare_g92, source=source, header=header,
                         map_label=map_label, chunk_lines=chunk_lines, decimals=decimals,
-                        max_segments=max_segments, report=report)
+                        max_segments=max_segments, report=report, dialect=dialect)
+
+
+_LINE_END = re.compile(rb"[^\r\n]*(?:\r\n|\r|\n)|[^\r\n]+$")
 
 
 def _read_lines(fh, path: str) -> Iterator[str]:
-    """Lines of a binary file handle as str, refusing NUL bytes and invalid UTF-8."""
+    """Lines of a binary file handle as str, refusing NUL bytes and invalid UTF-8.
+
+    A line ends at LF, CR LF or a lone CR, as firmwares end it (Marlin and grbl read a CR as
+    the end of a line), so a file with CR line ends is read line by line and keeps them.
+    """
     offset = 0
-    for no, raw in enumerate(fh, start=1):
-        if b"\x00" in raw:
-            off = offset + raw.index(b"\x00")
-            raise GcodeError(path, no, f"NUL byte at byte offset {off}: this is not a text G-code file "
-                                       "(binary G-code such as .bgcode must be converted to text first)",
-                             offset=off)
+    no = 0
+    raws = iter(fh)
+    while True:
         try:
-            yield raw.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            off = offset + exc.start
-            raise GcodeError(path, no, f"invalid UTF-8 at byte offset {off} (byte 0x{raw[exc.start]:02x}): "
-                                       "this is not a text G-code file, or it uses another encoding; save it "
-                                       "as UTF-8 or ASCII", offset=off) from None
-        offset += len(raw)
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    try:
-        if b.exists() and os.path.samefile(a, b):
-            return True
-    except OSError:
-        pass
-    return a.resolve() == b.resolve()
+            raw = next(raws)
+        except StopIteration:
+            return
+        except OSError as exc:
+            raise GcodeError(path, no + 1, f"cannot read the file: {exc.strerror or exc}") from exc
+        i = raw.find(b"\r")
+        # Split only at a CR inside the chunk (the CR of its final CR LF, or a final CR, ends it).
+        inner = i >= 0 and i != len(raw) - 1 and not (i == len(raw) - 2 and raw.endswith(b"\r\n"))
+        parts = _LINE_END.findall(raw) if inner else (raw,)
+        for part in parts:
+            no += 1
+            if b"\x00" in part:
+                off = offset + part.index(b"\x00")
+                raise GcodeError(path, no, f"NUL byte at byte offset {off}: this is not a text G-code file "
+                                           "(binary G-code such as .bgcode must be converted to text first)",
+                                 offset=off)
+            try:
+                yield part.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                off = offset + exc.start
+                raise GcodeError(path, no, f"invalid UTF-8 at byte offset {off} (byte 0x{part[exc.start]:02x}): "
+                                           "this is not a text G-code file, or it uses another encoding; save it "
+                                           "as UTF-8 or ASCII", offset=off) from None
+            offset += len(part)
 
 
 def compensate_file(src, dst, compensation, **kwargs) -> CompensateReport:
@@ -720,30 +757,39 @@ def compensate_file(src, dst, compensation, **kwargs) -> CompensateReport:
     Parameters
     ----------
     src : str or os.PathLike
-        The job (text G-code, UTF-8 or ASCII). Never modified.
+        The job (text G-code, UTF-8 or ASCII; LF, CR LF or CR line ends). Never modified.
     dst : str or os.PathLike
-        Output file; must not be ``src``. Written through a temporary file, so
-        an error leaves no output (and an existing ``dst`` unchanged).
+        Output file; must not be ``src`` or the compensation file, by any path (a symbolic or
+        hard link included), nor an existing folder. Written through a temporary file, so an
+        error leaves no output (and an existing ``dst`` unchanged).
     compensation : Compensation, duck-typed object, or path
         A path is read with :meth:`pkmcal.compensation.Compensation.load` and
         named in the header with its sha256.
     **kwargs
-        As for :func:`compensate_lines` (tolerance, extrapolate, arcs, ...).
+        As for :func:`compensate_lines` (tolerance, extrapolate, arcs, dialect, ...).
 
     Returns
     -------
     report : CompensateReport
+
+    Raises
+    ------
+    GcodeError
+        For a refused line (naming it), and for an output that is an input or a folder.
+    OutputPathError
+        The output cannot be written (a full disk, no permission); the message names it.
     """
     src, dst = Path(src), Path(dst)
-    if _same_file(src, dst):
-        raise GcodeError(src, None, "the output is the input file; write the compensated job to another file "
-                                    "(e.g. -o job.compensated.gcode): the input is never modified")
+    map_path = Path(compensation) if isinstance(compensation, (str, os.PathLike)) else None
+    try:
+        check_output(dst, src, map_path, what="output")
+    except OutputPathError as exc:
+        raise GcodeError(src, None, str(exc)) from None
     if not src.is_file():
         if not src.exists():
             raise FileNotFoundError(f"{src}: no such G-code file")
         raise GcodeError(src, None, "not a regular file")
-    if isinstance(compensation, (str, os.PathLike)):
-        map_path = Path(compensation)
+    if map_path is not None:
         raw = map_path.read_bytes()
         kwargs.setdefault("map_label", f"{map_path.name} (sha256 {hashlib.sha256(raw).hexdigest()})")
         compensation = Compensation.load(map_path)
@@ -751,7 +797,9 @@ def compensate_file(src, dst, compensation, **kwargs) -> CompensateReport:
     report.output = str(dst)
     kwargs.setdefault("source", str(src))
     comp = _make_compensator(compensation, report, **kwargs)
-    with open(src, "rb") as fin, atomic_open(dst) as fout:
+    with open(src, "rb") as fin, writing(dst, "compensated job"), atomic_open(dst) as fout:
+        # Reading errors are GcodeErrors naming the input (see _read_lines); an OSError here
+        # is the output's (a full disk, no permission).
         for block in comp.run(_read_lines(fin, str(src))):
             fout.write("".join(block).encode("utf-8"))
     return report

@@ -20,7 +20,7 @@ __all__ = ["run_gcode"]
 
 
 def run_gcode(machine, lines: Iterable[str], *, source: str = "<lines>", spindle_max: float = 1000.0,
-              arc_tolerance: float = 0.001, progress: bool = False) -> int:
+              arc_tolerance: float = 0.001, progress: bool = False, dialect: str | None = None) -> int:
     """Execute a program on a :class:`pkmcal.drivers.Machine`.
 
     The program's coordinates are sent as they are (``machine.move_to``): a
@@ -44,6 +44,9 @@ def run_gcode(machine, lines: Iterable[str], *, source: str = "<lines>", spindle
         Chord tolerance of arcs [mm].
     progress : bool
         Show a progress bar (lines).
+    dialect : {None, "marlin", "grbl"}
+        Reading of a line with several commands (see :class:`GcodeState`); by default a line
+        that Marlin and grbl read differently is refused.
 
     Returns
     -------
@@ -56,7 +59,7 @@ def run_gcode(machine, lines: Iterable[str], *, source: str = "<lines>", spindle
         For the inputs :class:`GcodeState` refuses, and for a probing command
         (G29, G30, ...) whose end position the program does not say.
     """
-    st = GcodeState(source=source)
+    st = GcodeState(source=source, dialect=dialect)
     st.set_machine_position(machine.position)
     count = 0
     it = lines
