@@ -10,7 +10,8 @@ command made it::
 
 and the rules are:
 
-- a folder that does not exist, or is empty, is the command's: it is created and marked;
+- a folder that does not exist, or is empty (or holds nothing but a marker: a command that
+  stopped on a bad input before it wrote anything), is the command's: it is created and marked;
 - a folder marked by the same command is the command's again (its files of the same name are
   replaced, as they always were);
 - a folder marked by another command is refused;
@@ -117,6 +118,7 @@ def claim_output_folder(folder, command: str, *, force: bool = False,
     >>> out = Path(tempfile.mkdtemp()) / "results"
     >>> claim_output_folder(out, "compare") == out and output_command(out)
     'compare'
+    >>> _ = (out / "summary.md").write_text("# compare results")
     >>> claim_output_folder(out, "demo")  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
@@ -126,14 +128,14 @@ def claim_output_folder(folder, command: str, *, force: bool = False,
     if folder.exists() and not folder.is_dir():
         raise FileExistsError(f"results folder '{folder}' is a file, not a folder; choose another --out")
     owner = output_command(folder) if folder.is_dir() else None
-    entries = sorted(os.listdir(folder)) if folder.is_dir() else []
-    if owner != command and not force:
+    entries = sorted(n for n in os.listdir(folder) if n != MARKER) if folder.is_dir() else []
+    if owner != command and not force and entries:
         if owner is not None:
             raise OutputFolderError(
                 f"results folder '{folder}' holds the results of `pkmcal {owner}`; `pkmcal {command}` would "
                 f"replace its files. Choose another --out, or pass --force to write into it anyway (files of "
                 f"the same names are replaced).", path=folder, owner=owner)
-        if entries and not (legacy is not None and legacy(folder)):
+        if not (legacy is not None and legacy(folder)):
             shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
             raise OutputFolderError(
                 f"results folder '{folder}' is not empty ({shown}) and was not made by `pkmcal {command}`; "

@@ -84,9 +84,18 @@ def test_a_damaged_marker_counts_as_no_marker(tmp_path, marker):
     folder = tmp_path / "out"
     folder.mkdir()
     (folder / MARKER).write_bytes(marker)
+    (folder / "summary.md").write_text("# results\n")
     assert output_command(folder) is None
-    with pytest.raises(OutputFolderError, match="not empty"):
+    with pytest.raises(OutputFolderError, match=r"not empty \(summary.md\)"):
         claim_output_folder(folder, "compare")
+
+
+def test_a_folder_holding_only_a_marker_is_anyones(tmp_path):
+    """A command that stopped on a bad input leaves its marked, empty folder; another may take it."""
+    folder = tmp_path / "out"
+    claim_output_folder(folder, "compare")
+    claim_output_folder(folder, "demo")
+    assert output_command(folder) == "demo"
 
 
 def test_an_unmarked_folder_its_command_recognises_is_taken_back(tmp_path):
