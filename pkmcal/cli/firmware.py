@@ -7,32 +7,59 @@ from pathlib import Path
 
 import numpy as np
 
+from pkmcal.common.checks import whole
+from pkmcal.common.paths import check_output, writing
 from pkmcal.compensation import Compensation
 from pkmcal.errormap import ErrorMap
-from pkmcal.export.firmware import read_firmware_mesh, write_klipper_mesh, write_rrf_heightmap
+from pkmcal.export.firmware import (MAX_AXIS_NODES, MAX_MESH_NODES, RRF_MAX_POINTS, read_firmware_mesh,
+                                    write_klipper_mesh, write_rrf_heightmap)
 
 __all__ = ["add_parser"]
 
-_RRF_DEFAULT_MAX = 441
+
+def _sidecar(path) -> Path:
+    """The JSON sidecar of an error map CSV (ErrorMap.save writes ``<path>.json`` beside it)."""
+    p = Path(path)
+    return p.with_suffix(p.suffix + ".json")
 
 
 def _load_source(path: str):
     """A Compensation (JSON) or a z error map (CSV with its .json sidecar)."""
 
     p = Path(path)
-    if p.suffix.lower() == ".csv":
-        return ErrorMap.load(p)
-    return Compensation.load(p)
+    try:
+        if p.suffix.lower() == ".csv":
+            return ErrorMap.load(p)
+        comp = Compensation.load(p)
+    except (FileNotFoundError, ValueError):
+        raise
+    except OSError as exc:  # no permission, a folder given as the map
+        raise ValueError(f"{exc.filename or p}: cannot read it: {exc.strerror or exc}; nothing was written") from None
+    if comp.fitters["z"] is not None:
+        cx, cy = comp.region.center
+        if not np.isfinite(comp.command_from_physical([cx, cy, 0.0])).all():
+            raise ValueError(f"{p}: the compensation gives no finite command at the centre of its region (x={cx:g}, "
+                             f"y={cy:g}) mm: the file holds NaN or infinite coefficients (a damaged file or a failed "
+                             "fit); compute the compensation again")
+    return comp
 
 
 def _export(args) -> int:
+    inputs = (args.map, _sidecar(args.map)) if Path(args.map).suffix.lower() == ".csv" else (args.map,)
+    check_output(args.output, *inputs, what=f"{args.format} mesh")
+    if args.max_points is not None:
+        whole(args.max_points, "--max-points", minimum=4, maximum=MAX_MESH_NODES,
+              hint="the most points the controller takes, 441 or 961")
+    if args.count is not None:
+        whole(args.count, "--count", minimum=3, maximum=MAX_AXIS_NODES, hint="nodes per axis")
     src = _load_source(args.map)
     if args.format == "rrf":
         if args.count is not None or args.profile is not None or args.algo is not None or args.pps is not None:
             raise ValueError("--count, --profile, --algo and --pps are Klipper options; for --format rrf give "
                              "the node spacing with --spacing MM")
         mesh = write_rrf_heightmap(args.output, src, spacing=args.spacing, radius=args.radius,
-                                   extrapolate=args.extrapolate, max_points=args.max_points or _RRF_DEFAULT_MAX)
+                                   extrapolate=args.extrapolate,
+                                   max_points=RRF_MAX_POINTS if args.max_points is None else args.max_points)
         load = f'G29 S1 P"{Path(args.output).name}"  (copy the file to 0:/sys/ on the controller)'
     else:
         if args.spacing is not None or args.max_points is not None:
@@ -54,9 +81,23 @@ def _export(args) -> int:
 
 
 def _import(args) -> int:
-    mesh = read_firmware_mesh(args.file, profile=args.profile, format=args.format)
+    check_output(args.output, args.file, what="error map")
+    check_output(_sidecar(args.output), args.file, what="error map's JSON sidecar")
+    try:
+        mesh = read_firmware_mesh(args.file, profile=args.profile, format=args.format)
+    except (FileNotFoundError, ValueError):
+        raise
+    except OSError as exc:  # no permission, a folder given as the map
+        raise ValueError(f"{exc.filename or args.file}: cannot read it: {exc.strerror or exc}; nothing was "
+                         "written") from None
     emap = mesh.to_error_map()
-    emap.save(args.output)
+    if not emap.usable.any():
+        ny, nx = mesh.shape
+        raise ValueError(f"{args.file}: none of the {nx} x {ny} nodes of the map is a measurement (all are "
+                         "unprobed or padded, e.g. RRF's bare 0): there is nothing to import; probe the bed "
+                         "again, or check that the file is the map you meant")
+    with writing(args.output, "error map"):
+        emap.save(args.output)
     dev = emap.deviation[emap.usable]
     ny, nx = mesh.shape
     name = f" profile {mesh.profile!r}" if mesh.profile else ""
@@ -95,7 +136,7 @@ def add_parser(sub) -> None:
     e.add_argument("--spacing", type=float, metavar="MM",
                    help="rrf: node spacing [mm] (default: 21 nodes across, or the map's lattice)")
     e.add_argument("--max-points", type=int, default=None, metavar="N",
-                   help=f"rrf: largest map the controller takes (default {_RRF_DEFAULT_MAX}; 961 on some Duet 3)")
+                   help=f"rrf: largest map the controller takes (default {RRF_MAX_POINTS}; 961 on some Duet 3)")
     e.add_argument("--radius", type=float, metavar="MM",
                    help="round bed: rrf writes nodes beyond the radius about the origin as unprobed; klipper "
                         "pads nodes beyond it from the mesh centre")

@@ -29,6 +29,9 @@ RepRapFirmware (``G29 S1``/``M375`` load it; ``Grid.cpp`` of RRF 3.x):
   (from 3.3-beta2; the parameter line then starts with the axis letters, e.g. ``X,Y,``);
 - line 3 the parameters; then ``ynum`` rows of ``xnum`` values, row ``j`` at
   ``y = ymin + j * yspacing``, column ``i`` at ``x = xmin + i * xspacing``.
+  RRF does not read ``xnum``/``ynum``: it counts ``int((xmax - xmin) / xspacing) + 1``
+  nodes per row (and likewise for y), so a file whose extent gives other counts is
+  refused here, naming ``xmax`` or ``ymax``.
 - Unprobed points are written as a bare ``0`` (no decimal point) and probed
   ones with 3 decimals (``0.000`` is a probed zero); RRF's loader tells them
   apart by that, and so does this reader. Files written by other tools may
@@ -63,6 +66,10 @@ Klipper (``BED_MESH_PROFILE LOAD=NAME``; profile version 1):
   same holds for ``zero_reference_position`` as far as the real maps show (a
   map saved with ``zero_reference_position: 0,0`` holds 0.000000 at the centre).
 
+Sizes: a file that declares more than :data:`MAX_MESH_NODES` nodes, or more rows than it
+holds, is refused before anything is allocated; the writers take at most
+:data:`MAX_AXIS_NODES` nodes per axis.
+
 In an :class:`~pkmcal.errormap.ErrorMap` read from a firmware map, padded and
 unprobed nodes are kept (every node is a point, row by row: index
 ``j * nx + i``) but masked: deviation NaN, count 0, flags ``"padded"`` or
@@ -82,6 +89,8 @@ from pathlib import Path
 import numpy as np
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.checks import whole
+from pkmcal.common.paths import check_output, writing
 from pkmcal.compensation import Compensation
 from pkmcal.errormap import ErrorMap
 from pkmcal.fitting.base import Fitter, check_range
@@ -93,7 +102,7 @@ from pkmcal.workspace import CircularGrid
 __all__ = ["FirmwareMapError", "FirmwareMesh", "read_rrf_heightmap", "read_klipper_mesh", "klipper_profiles",
            "read_firmware_mesh", "load_firmware_map", "mesh_error_map", "fitter_from_mesh",
            "write_rrf_heightmap", "write_klipper_mesh", "RRF_MAX_POINTS", "RRF_MAX_ROW_POINTS",
-           "DEFAULT_NODES_PER_AXIS"]
+           "DEFAULT_NODES_PER_AXIS", "MAX_MESH_NODES", "MAX_AXIS_NODES"]
 
 RRF_MAX_POINTS = 441
 """RepRapFirmware's largest height map on most boards (961 on some Duet 3 builds)."""
@@ -103,6 +112,13 @@ RRF_MAX_ROW_POINTS = 41
 
 DEFAULT_NODES_PER_AXIS = 21
 """Nodes per axis of an exported map of a fitted compensation when no spacing/count is given."""
+
+MAX_MESH_NODES = 1_000_000
+"""Most nodes pkmcal reads or writes in one mesh (RepRapFirmware takes at most 961, Klipper's meshes are
+tens of nodes per axis): a file that declares more is refused before anything is allocated."""
+
+MAX_AXIS_NODES = 1000
+"""Most nodes per axis of a mesh pkmcal writes (``x_count``, ``y_count``, ``max_points`` per row)."""
 
 _RRF_COMMENT = "RepRapFirmware height map file v"
 _RRF_LABELS = (
@@ -271,13 +287,29 @@ def _parse_rrf(text: str, source) -> FirmwareMesh:
         if not v > 0:
             raise FirmwareMapError(source, f"{nm} must be positive [mm], got {v:g}", line=3, field=nm)
     nx, ny = int(nxf), int(nyf)
-    values = np.full((ny, nx), np.nan)
     body = lines[3:]
+    # Sizes are checked against a limit and against the file before anything is allocated.
+    if nx * ny > MAX_MESH_NODES:
+        raise FirmwareMapError(source, f"{keys[7]} x {keys[8]} = {nx} x {ny} = {nx * ny:g} nodes is more than pkmcal "
+                                       f"reads ({MAX_MESH_NODES}; RepRapFirmware itself takes at most 961): the "
+                                       "parameter line is damaged", line=3, field=f"{keys[7]},{keys[8]}")
+    if ny > len(body):
+        raise FirmwareMapError(source, f"the file ends after {len(body)} of {ny} rows ({keys[8]} = {ny})",
+                               line=len(lines), field=keys[8])
+    # RepRapFirmware does not read xnum/ynum: it counts the nodes from min, max and spacing
+    # (int((max - min) / spacing) + 1). A file whose counts disagree would be read differently.
+    for (nm_lo, lo), (nm_hi, hi), nm_s, s_, nm_n, n_ in (((keys[0], xmin), (keys[1], xmax), keys[5], sx, keys[7], nx),
+                                                         ((keys[2], ymin), (keys[3], ymax), keys[6], sy, keys[8], ny)):
+        counted = math.floor((hi - lo) / s_ + 1e-4) + 1
+        if counted != n_:
+            raise FirmwareMapError(source, f"{nm_hi} = {hi:g} does not match {nm_lo} = {lo:g}, {nm_s} = {s_:g} and "
+                                           f"{nm_n} = {n_}: RepRapFirmware counts the nodes from {nm_lo}, {nm_hi} "
+                                           f"and the spacing ({max(counted, 0)} here), not from {nm_n}, so it would "
+                                           f"read this map differently; fix {nm_hi} (the last of {n_} nodes is at "
+                                           f"{lo + (n_ - 1) * s_:.2f}) or {nm_n}", line=3, field=nm_hi)
+    values = np.full((ny, nx), np.nan)
     for r in range(ny):
         lineno = 4 + r
-        if r >= len(body):
-            raise FirmwareMapError(source, f"the file ends after {r} of {ny} rows ({keys[8]} = {ny})",
-                                   line=len(lines))
         toks = body[r].split(",")
         if not body[r].strip():
             raise FirmwareMapError(source, f"row {r + 1} of {ny} is empty", line=lineno)
@@ -489,6 +521,9 @@ def _parse_klipper(text: str, source, profile: str | None, round_bed: bool | Non
     for key, v, ln in (("x_count", nx, ln_x), ("y_count", ny, ln_y)):
         if v < 2:
             raise FirmwareMapError(source, f"{what}: {key} must be at least 2, got {v}", line=ln, field=key)
+    if nx * ny > MAX_MESH_NODES:
+        raise FirmwareMapError(source, f"{what}: x_count x y_count = {nx} x {ny} = {nx * ny:g} nodes is more than "
+                               f"pkmcal reads ({MAX_MESH_NODES}): the profile is damaged", line=ln_x, field="x_count")
     px, ln_px = opt("mesh_x_pps", int)
     py, ln_py = opt("mesh_y_pps", int)
     for key, v, ln in (("mesh_x_pps", px, ln_px), ("mesh_y_pps", py, ln_py)):
@@ -515,12 +550,15 @@ def _parse_klipper(text: str, source, profile: str | None, round_bed: bool | Non
     if len(rows) != ny:
         raise FirmwareMapError(source, f"{what}: points has {len(rows)} rows but y_count = {ny}", line=ln_p,
                                field="points")
-    z = np.empty((ny, nx))
+    split_rows = []
     for r, (n, t) in enumerate(rows):
         toks = t.rstrip(",").split(",")
         if len(toks) != nx:
             raise FirmwareMapError(source, f"{what}: points row {r + 1} of {ny} has {len(toks)} values but "
                                            f"x_count = {nx}", line=n, field="points")
+        split_rows.append(toks)
+    z = np.empty((ny, nx))                    # only now: its size is that of the file's rows
+    for r, ((n, _), toks) in enumerate(zip(rows, split_rows)):
         for c, tok in enumerate(toks):
             z[r, c] = _number(tok, source, n, f"{what}, points row {r + 1}, column {c + 1}")
     x = np.linspace(lim["min_x"][0], lim["max_x"][0], nx)
@@ -750,10 +788,18 @@ def _sample(kind, src, xs, ys, *, extrapolate: bool) -> tuple[np.ndarray, int]:
         z, _ = nodes_from_data(src.points[ok, :2], src.deviation[ok], xs, ys, 0.5 * step)
         return z, int((~np.isfinite(z)).sum())
     f = src.fitters["z"] if kind == "compensation" else src
-    z = f.predict(q)
+    z = np.asarray(f.predict(q), dtype=float)
     outside = 0
+    inside = src.region.contains(q) if kind == "compensation" else np.ones(len(q), bool)
+    bad = inside & ~np.isfinite(z)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        where = "inside its calibrated region " if kind == "compensation" else ""
+        raise ValueError(f"the z map gives no finite value at the node (x={q[i, 0]:g}, y={q[i, 1]:g}) mm {where}"
+                         f"({int(bad.sum())} such nodes): the {kind} holds NaN or infinite coefficients (a damaged "
+                         "file or a failed fit); compute or load it again")
     if kind == "compensation" and not extrapolate:
-        out = ~src.region.contains(q)
+        out = ~inside
         z[out] = np.nan
         outside = int(out.sum())
     return z.reshape(gy.shape), outside
@@ -823,14 +869,19 @@ def write_rrf_heightmap(path, source, *, x_range=None, y_range=None, spacing=Non
     ValueError
         No z map in the source, a bad range or spacing, too many points for RRF.
     """
+    path = check_output(path, what="height map")
+    max_points = whole(max_points, "max_points", minimum=4, maximum=MAX_MESH_NODES,
+                       hint="the most points of a RepRapFirmware height map, 441 or 961")
     kind, src = _source_kind(source)
     xr, yr = _default_ranges(kind, src, x_range, y_range)
     xr, yr = check_range(xr, "x_range"), check_range(yr, "y_range")
     if spacing is None:
         if kind == "errormap":
-            # Nodes on the measured lattice: the smallest multiple of its spacing within RRF's limits.
+            # Nodes on the measured lattice: the smallest multiple of its spacing within RRF's limits,
+            # searched from the smallest multiple that can fit (a fine lattice needs no long count).
             s = infer_spacing(src.points[src.usable, :2])
-            k = 1
+            # (a row of more than 41 nodes needs k > x extent / (41 s), so no smaller k fits)
+            k = max(1, math.floor((xr[1] - xr[0]) / (RRF_MAX_ROW_POINTS * s)))
             while True:
                 nx = math.floor((xr[1] - xr[0]) / (k * s) + 1e-9) + 1
                 ny = math.floor((yr[1] - yr[0]) / (k * s) + 1e-9) + 1
@@ -901,7 +952,8 @@ def write_rrf_heightmap(path, source, *, x_range=None, y_range=None, spacing=Non
         lines.append(",".join("      0" if not np.isfinite(v) else f"{v + 0.0:7.3f}" for v in row))
     text = "\n".join(lines) + "\n"
     mesh = _parse_rrf(text, Path(path))
-    atomic_write(path, text)
+    with writing(path, "height map"):
+        atomic_write(path, text)
     mesh.params["left_out"] = left_out
     return mesh
 
@@ -965,6 +1017,7 @@ def write_klipper_mesh(path, source, *, profile: str = "pkmcal", x_count: int | 
     if not isinstance(profile, str) or not _PROFILE_NAME.fullmatch(profile):
         raise ValueError(f"profile must be a non-empty name without spaces, brackets or any of '#;=:' "
                          f"(BED_MESH_PROFILE LOAD=NAME takes one word), got {profile!r}")
+    path = check_output(path, what="Klipper mesh")
     kind, src = _source_kind(source)
     xr, yr = _default_ranges(kind, src, x_range, y_range)
     xr = tuple(round(v, 6) for v in check_range(xr, "x_range"))
@@ -972,6 +1025,9 @@ def write_klipper_mesh(path, source, *, profile: str = "pkmcal", x_count: int | 
     for nm, c in (("x_count", x_count), ("y_count", y_count)):
         if c is not None and (isinstance(c, bool) or int(c) != c or c < 3):
             raise ValueError(f"{nm} must be a whole number >= 3 (Klipper's minimum), got {c!r}")
+        if c is not None and c > MAX_AXIS_NODES:
+            raise ValueError(f"{nm} must be at most {MAX_AXIS_NODES} nodes (Klipper's meshes have tens of nodes "
+                             f"per axis; {c} x {c} would take {8 * c * c / 2**30:.3g} GiB), got {c!r}")
     if x_count is None:
         if kind == "errormap":
             s = infer_spacing(src.points[src.usable, :2])
@@ -1045,6 +1101,7 @@ def write_klipper_mesh(path, source, *, profile: str = "pkmcal", x_count: int | 
         body = ["#*# " + ln for ln in body]
     text = "\n".join(head + body) + "\n"
     mesh = _parse_klipper(text, Path(path), profile, None)
-    atomic_write(path, text)
+    with writing(path, "Klipper mesh"):
+        atomic_write(path, text)
     mesh.params["left_out"] = left_out
     return mesh

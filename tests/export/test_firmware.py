@@ -521,3 +521,165 @@ def test_cli_errors_exit_2_with_the_reason(tmp_path, comp, capsys):
     assert main(["firmware", "export", "--map", str(tmp_path / "missing.json"), "--format", "rrf",
                  "-o", str(tmp_path / "h.csv")]) == 2
     assert "missing.json" in capsys.readouterr().err
+
+
+# -- sizes, inconsistent maps and broken sources (issue 12) ------------------------------------------
+
+import tracemalloc  # noqa: E402
+
+from pkmcal.common.paths import OutputPathError  # noqa: E402
+from pkmcal.export.firmware import MAX_AXIS_NODES, MAX_MESH_NODES  # noqa: E402
+
+RRF_HEAD = "RepRapFirmware height map file v2 generated at 2024-05-01 10:00\n"
+RRF_LABELS = ("xmin,xmax,ymin,ymax,radius,spacing,xnum,ynum",
+              "xmin,xmax,ymin,ymax,radius,xspacing,yspacing,xnum,ynum",
+              "axis0,axis1,min0,max0,min1,max1,radius,spacing0,spacing1,num0,num1")
+
+
+def rrf_text(version, xmin, xmax, ymin, ymax, sx, sy, nx, ny, rows=None):
+    params = {0: f"{xmin},{xmax},{ymin},{ymax},-1,{sx},{nx},{ny}",
+              1: f"{xmin},{xmax},{ymin},{ymax},-1,{sx},{sy},{nx},{ny}",
+              2: f"X,Y,{xmin},{xmax},{ymin},{ymax},-1,{sx},{sy},{nx},{ny}"}[version]
+    if rows is None:
+        rows = ["," .join(["0.100"] * int(min(nx, 50)))] * int(min(ny, 50))
+    return RRF_HEAD + RRF_LABELS[version] + "\n" + params + "\n" + "\n".join(rows) + "\n"
+
+
+def peak_mib(fn, *args, **kwargs):
+    """Largest memory allocated [MiB] while ``fn`` runs, and the exception it raised."""
+    tracemalloc.start()
+    try:
+        fn(*args, **kwargs)
+        exc = None
+    except Exception as e:  # noqa: BLE001 - returned to the test
+        exc = e
+    peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
+    tracemalloc.stop()
+    return peak, exc
+
+
+@pytest.mark.parametrize("nx,ny,match", [(10 ** 6, 10 ** 6, "more than pkmcal reads"),
+                                         (10 ** 8, 3, "more than pkmcal reads"),
+                                         (3, 10 ** 8, "more than pkmcal reads"),
+                                         (1001, 1001, "more than pkmcal reads"),
+                                         (3, 5000, "ends after 3 of 5000 rows")])
+def test_rrf_declared_size_is_checked_before_anything_is_allocated(tmp_path, nx, ny, match):
+    text = rrf_text(1, 0, 10 * (nx - 1), 0, 10 * (ny - 1), 10, 10, nx, ny, rows=["0.1,0.2,0.3"] * 3)
+    p = write(tmp_path, text, "heightmap.csv")
+    peak, exc = peak_mib(read_rrf_heightmap, p)
+    assert isinstance(exc, FirmwareMapError) and match in str(exc) and exc.line == (3 if "more" in match else 6)
+    assert peak < 20
+
+
+@pytest.mark.parametrize("version", [0, 1, 2])
+@pytest.mark.parametrize("params,field", [
+    ((0, 200, 0, 20, 10, 10, 3, 3), "max0"),         # the example of the issue: xmax far beyond xnum
+    ((0, 15, 0, 20, 10, 10, 3, 3), "max0"),          # short of the last node
+    ((0, 20, 0, 200, 10, 10, 3, 3), "max1"),
+    ((0, 20, 0, 5, 10, 10, 3, 3), "max1"),
+    ((20, 0, 0, 20, 10, 10, 3, 3), "max0"),          # min above max
+    ((0, 20, 0, 20, 6, 10, 3, 3), "max0")])          # RRF would count 4 nodes with this spacing
+def test_rrf_inconsistent_extent_is_refused_naming_the_field(tmp_path, version, params, field):
+    xmin, xmax, ymin, ymax, sx, sy, nx, ny = params
+    if version == 0:
+        sy = sx
+        if field == "max1" and params[5] != params[4]:
+            return
+    text = rrf_text(version, xmin, xmax, ymin, ymax, sx, sy, nx, ny, rows=["0.1,0.2,0.3"] * 3)
+    name = {0: {"max0": "xmax", "max1": "ymax"}, 1: {"max0": "xmax", "max1": "ymax"},
+            2: {"max0": "max0", "max1": "max1"}}[version][field]
+    with pytest.raises(FirmwareMapError, match="RepRapFirmware counts the nodes") as ei:
+        read_rrf_heightmap(write(tmp_path, text, "heightmap.csv"))
+    assert ei.value.field == name and ei.value.line == 3 and f"fix {name}" in str(ei.value)
+
+
+def test_rrf_extent_beyond_the_last_node_within_a_spacing_is_read_as_rrf_does(tmp_path):
+    # RRF counts int((max - min) / spacing) + 1 nodes: a max between two nodes is consistent.
+    text = rrf_text(1, 0, 25, 0, 20, 10, 10, 3, 3, rows=["0.1,0.2,0.3"] * 3)
+    assert read_rrf_heightmap(write(tmp_path, text, "heightmap.csv")).shape == (3, 3)
+
+
+@pytest.mark.parametrize("nx,ny", [(10 ** 12, 3), (3, 10 ** 12), (2000, 2000)])
+def test_klipper_declared_size_is_checked_before_anything_is_allocated(tmp_path, nx, ny):
+    text = KLIPPER_CFG.replace("#*# x_count = 3", f"#*# x_count = {nx}").replace("#*# y_count = 3",
+                                                                                 f"#*# y_count = {ny}")
+    p = write(tmp_path, text, "printer.cfg")
+    peak, exc = peak_mib(read_klipper_mesh, p, "default")
+    assert isinstance(exc, FirmwareMapError) and exc.field in ("x_count", "points") and peak < 20
+
+
+@pytest.mark.parametrize("kwargs,match", [({"x_count": 100_000}, "at most"), ({"y_count": 10 ** 9}, "at most"),
+                                          ({"x_count": MAX_AXIS_NODES + 1}, "at most")])
+def test_klipper_export_counts_are_bounded_before_allocating(tmp_path, comp, kwargs, match):
+    peak, exc = peak_mib(write_klipper_mesh, tmp_path / "m.cfg", comp, **kwargs)
+    assert isinstance(exc, ValueError) and match in str(exc) and peak < 20
+    assert not (tmp_path / "m.cfg").exists()
+
+
+@pytest.mark.parametrize("max_points", [0, -1, 3, 2.5, MAX_MESH_NODES + 1, True])
+def test_rrf_export_max_points_is_checked(tmp_path, comp, max_points):
+    with pytest.raises(ValueError, match="max_points"):
+        write_rrf_heightmap(tmp_path / "h.csv", comp, max_points=max_points)
+
+
+@pytest.mark.parametrize("argv,match", [(["--format", "rrf", "--max-points", "0"], "--max-points"),
+                                        (["--format", "rrf", "--max-points", "-5"], "--max-points"),
+                                        (["--format", "klipper", "--count", "100000"], "--count"),
+                                        (["--format", "klipper", "--count", "2"], "--count")])
+def test_cli_export_sizes_are_checked_not_replaced(tmp_path, comp, capsys, argv, match):
+    comp.save(tmp_path / "cal.json")
+    assert main(["firmware", "export", "--map", str(tmp_path / "cal.json"), "-o", str(tmp_path / "out"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("writer", [write_rrf_heightmap, write_klipper_mesh])
+def test_writers_refuse_a_folder(tmp_path, comp, writer):
+    with pytest.raises(OutputPathError, match="existing folder"):
+        writer(tmp_path, comp)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")      # numpy's, from evaluating inf coefficients
+@pytest.mark.parametrize("writer", [write_rrf_heightmap, write_klipper_mesh])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_broken_compensation_is_named_as_such(tmp_path, comp, writer, bad):
+    d = comp.to_dict()
+    d["fitters"]["z"]["coefficients"][1] = bad
+    broken = Compensation.from_dict(d)
+    with pytest.raises(ValueError, match="NaN or infinite coefficients") as ei:
+        writer(tmp_path / "m.out", broken)
+    assert "no node of the mesh has a value" not in str(ei.value)
+    assert not (tmp_path / "m.out").exists()
+
+
+def test_cli_a_broken_compensation_names_its_file(tmp_path, comp, capsys):
+    d = comp.to_dict()
+    d["fitters"]["z"]["coefficients"][0] = float("nan")
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    for fmt in ("rrf", "klipper"):
+        assert main(["firmware", "export", "--map", str(tmp_path / "bad.json"), "--format", fmt,
+                     "-o", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err
+        assert "bad.json" in err and "NaN or infinite" in err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("text", [
+    rrf_text(1, 0, 20, 0, 20, 10, 10, 3, 3, rows=["0,0,0"] * 3),                  # every node unprobed
+    rrf_text(1, 0, 20, 0, 20, 10, 10, 3, 3, rows=["      0,      0,      0"] * 3),  # as RRF writes them
+    rrf_text(2, -20, 20, -20, 20, 20, 20, 3, 3, rows=["0,0,0"] * 3)])
+def test_cli_import_of_a_map_without_measurements_writes_nothing(tmp_path, capsys, text):
+    p = write(tmp_path, text, "heightmap.csv")
+    before = p.read_bytes()
+    assert main(["firmware", "import", str(p), "-o", str(tmp_path / "z.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "none of the 3 x 3 nodes" in err and str(p) in err and "zero-size" not in err
+    assert not (tmp_path / "z.csv").exists() and not (tmp_path / "z.csv.json").exists()
+    assert p.read_bytes() == before
+
+
+def test_rrf_export_from_a_fine_error_map_finds_its_spacing_quickly(tmp_path):
+    """The node spacing search starts where a row can first fit: a fine lattice gives the same map."""
+    grid = CircularGrid(60.0, 0.5)
+    emap = z_map(grid, z_true(grid.points[:, :2]))
+    mesh = write_rrf_heightmap(tmp_path / "h.csv", emap)
+    assert mesh.shape[1] <= 41 and mesh.params["xspacing"] >= 3.0
