@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pkmcal.board import scale_report, write_board_pdf
+from pkmcal.common.paths import check_output, writing
 
 __all__ = ["add_parser"]
 
@@ -18,8 +19,11 @@ def _board(args) -> int:
         raise ValueError("--ruler-x/--ruler-y go with --check")
     if args.square is None or args.output is None:
         raise ValueError("writing a board needs --square MM and -o FILE.pdf (or use --check)")
-    lay = write_board_pdf(args.output, args.square, paper=args.paper, landscape=args.landscape,
-                          margin=args.margin, title=not args.no_title)
+    # The board reads no file; its output may still not be a folder, and a disk error names it.
+    check_output(args.output, what="board PDF")
+    with writing(args.output, "board PDF"):
+        lay = write_board_pdf(args.output, args.square, paper=args.paper, landscape=args.landscape,
+                              margin=args.margin, title=not args.no_title)
     print(f"{args.output}: {lay.nx} x {lay.ny} squares of {lay.square:g} mm "
           f"(board {lay.width:g} x {lay.height:g} mm, {lay.inner_corners[0]} x {lay.inner_corners[1]} "
           f"inner corners) on {lay.paper_name}")

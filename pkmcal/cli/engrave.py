@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.paths import check_output, writing
 from pkmcal.compensation import Compensation
 from pkmcal.errormap import table2_frame
 from pkmcal.export.plots import figure_8, figure_9, save_figure
@@ -20,29 +21,45 @@ from pkmcal.workflow.engraving import (JOB_FILE, UNCOMPENSATED_JOB, engraving_fi
 
 __all__ = ["add_parser", "JOB_FILE"]
 
+COMPENSATED_JOB = "engraving_compensated.gcode"
+
+
+def _output_folder(out, files, inputs, what: str) -> Path:
+    """The folder ``-o`` and its files, checked before anything is read or written.
+
+    The folder must not be an existing file, and none of the files written into it may be
+    one of the inputs (by any path: a symbolic or hard link included).
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: -o names an existing file; give the folder for the {what}")
+    for name in files:
+        check_output(out / name, *inputs, what=f"{what} file {name}")
+    return out
+
+
 def _gcode(args) -> int:
-    out = Path(args.out)
+    out = _output_folder(args.out, (UNCOMPENSATED_JOB, COMPENSATED_JOB, JOB_FILE), (args.map,), "engraving jobs")
     points = engraving_grid(args.spacing, args.radius, (args.sheet[0], args.sheet[1]), margin=args.margin)
     fid = engraving_fiducials(points, args.spacing)
     kw = dict(fiducials=fid, dialect=args.dialect, dwell_ms=args.dwell_ms, z=args.z, feed=args.feed,
               mark=args.mark)
     if args.power is not None:
         kw["power"] = args.power
-    written = []
-    out.mkdir(parents=True, exist_ok=True)
-    plain = out / UNCOMPENSATED_JOB
-    atomic_write(plain, engraving_gcode(points, None, **kw))
-    written.append(plain)
+    # Everything is computed before the first file is written.
+    files = {out / UNCOMPENSATED_JOB: engraving_gcode(points, None, **kw)}
     if args.map:
         comp = Compensation.load(args.map)
-        comp_file = out / "engraving_compensated.gcode"
-        atomic_write(comp_file, engraving_gcode(points, comp, compensation_file=args.map,
-                                                extrapolate=args.extrapolate, **kw))
-        written.append(comp_file)
+        files[out / COMPENSATED_JOB] = engraving_gcode(points, comp, compensation_file=args.map,
+                                                       extrapolate=args.extrapolate, **kw)
     job = engraving_job(args.spacing, args.radius, (args.sheet[0], args.sheet[1]), margin=args.margin, z=args.z,
                         compensation_file=args.map or None)
-    atomic_write(out / JOB_FILE, json.dumps(job, indent=2))
-    written.append(out / JOB_FILE)
+    files[out / JOB_FILE] = json.dumps(job, indent=2)
+    written = []
+    for path, text in files.items():
+        with writing(path, "engraving job"):
+            atomic_write(path, text)
+        written.append(path)
     print(f"{len(points)} grid points and 3 orientation marks; wrote " + ", ".join(str(p) for p in written))
     return 0
 
@@ -64,6 +81,11 @@ def _load_job(path) -> dict:
 
 
 def _process(args) -> int:
+    stem = "engraving_after" if args.compensated else "engraving_before"
+    figure = "figure_9" if args.compensated else "figure_8"
+    names = [f"{stem}_{d}.csv{ext}" for d in "xy" for ext in ("", ".json")] + [f"{stem}_table2.csv"]
+    names += [f"{figure}.{ext}" for ext in ("pdf", "png")]
+    out = _output_folder(args.out, names, (args.scan, args.job, args.scanner_calibration), "engraving results")
     job = _load_job(args.job)
     points = engraving_grid(float(job["spacing"]), job["radius"], tuple(job["sheet"]), margin=float(job["margin"]))
     if job.get("points") is not None and int(job["points"]) != len(points):
@@ -80,17 +102,16 @@ def _process(args) -> int:
         for kw, opt in (("rotate=", "--rotate "), ("missing=", "--missing "), ("extra=", "--extra ")):
             msg = msg.replace(f"pass {kw}", f"pass {opt}").replace(f"({kw}", f"({opt}")
         raise type(exc)(msg) from exc
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    stem = "engraving_after" if args.compensated else "engraving_before"
-    res.error_x.save(out / f"{stem}_x.csv")
-    res.error_y.save(out / f"{stem}_y.csv")
     stage = "after" if args.compensated else "before"
     rows = table2_frame(res.table2_rows(stage, args.scheme if args.compensated else "none"))
-    atomic_write(out / f"{stem}_table2.csv", rows.to_csv(index=False, float_format="%.6f"))
     fig = (figure_9 if args.compensated else figure_8)(
         res.nominal, {"x": res.error_x.deviation, "y": res.error_y.deviation})
-    save_figure(fig, out / ("figure_9" if args.compensated else "figure_8"))
+    with writing(out, "engraving results"):
+        out.mkdir(parents=True, exist_ok=True)
+        res.error_x.save(out / f"{stem}_x.csv")
+        res.error_y.save(out / f"{stem}_y.csv")
+        atomic_write(out / f"{stem}_table2.csv", rows.to_csv(index=False, float_format="%.6f"))
+        save_figure(fig, out / figure)
     r = res.registration
     s = res.stats()
     print(f"{r.n_points} points found ({r.n_missing} missing, {r.n_extra} extra); rotation {r.rotation_deg:.3f} deg, "
