@@ -894,3 +894,25 @@ def test_the_output_may_not_be_the_map_or_a_folder(tmp_path, how):
     with pytest.raises(GcodeError, match="existing folder" if how == "folder" else "the output is the input file"):
         compensate_file(src, dst, mp)
     assert mp.read_bytes() == before
+
+
+@pytest.mark.parametrize("last,end", [("G1 X100 Y0", 100), ("N2 G1 X100 Y0", 100), ("G2 X0 Y0 I50 J0", 0),
+                                      ("G90 G1 X100 Y0", 100)])
+def test_a_last_line_without_newline_split_in_pieces_keeps_them_apart(last, end):
+    """The pieces of a split move end with a newline, except the very last (found by the fuzz test)."""
+    for term in ("\n", "\r\n"):
+        job = [f"N1 G1 X-100 Y0 Z1{term}" if last.startswith("N") else f"G1 X-100 Y0 Z1{term}", last]
+        out = "".join(compensate_lines(job, CURVY, dialect="grbl"))
+        pieces = out.split(term)
+        assert not out.endswith(term) and len(pieces) > 4
+        assert all(p.count("G1") <= 1 for p in pieces)
+        np.testing.assert_allclose(list(iter_moves(out.splitlines(keepends=True)))[-1].end,
+                                   CURVY.command_from_physical([end, 0, 1]), atol=1e-4)
+
+
+def test_an_arc_from_an_unknown_height_is_passed_through_and_reported():
+    """Its helix climbs from a z nobody knows (found by the fuzz test)."""
+    rep = CompensateReport()
+    out = body(comp_text("G1 X0 Y0\nG2 I5 J0 Z1\nG1 X1 Y1\n", report=rep))
+    assert out[1].startswith("G2 I5 J0 Z1 ; pkmcal: not compensated")
+    assert (rep.moves, rep.compensated, rep.uncompensated) == (3, 1, 2)

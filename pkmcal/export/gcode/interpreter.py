@@ -313,13 +313,16 @@ class ParsedLine:
     def __init__(self, no, text, term, code, comment, n, cs):
         self.no, self.text, self.term, self.code, self.comment, self.n, self.cs = no, text, term, code, comment, n, cs
 
-    def numbered(self, body: str, n: int, comment: str | None = None) -> str:
-        """``body`` as line number ``n`` (checksum if the original had one), with a comment."""
+    def numbered(self, body: str, n: int, comment: str | None = None, term: str | None = None) -> str:
+        """``body`` as line number ``n`` (checksum if the original had one), with a comment.
+
+        The line ends with ``term``, by default the terminator of this line.
+        """
         line = f"N{n} {body}"
         if self.cs:
             line += f"*{_checksum(line)}"
         c = self.comment if comment is None else comment
-        return line + (" " + c if c else "") + self.term
+        return line + (" " + c if c else "") + (self.term if term is None else term)
 
 
 class MoveRecord:
@@ -902,12 +905,15 @@ class GcodeState:
         lim = COORDINATE_LIMIT
         if not (-lim <= end[0] <= lim and -lim <= end[1] <= lim and -lim <= end[2] <= lim):
             k = next((k for k in range(3) if abs(end[k]) > lim), None)   # None: NaN, an unknown position
-        else:
-            k = None
-        if k is not None:
-            raise self.error(no, f"the move's target {'xyz'[k]} = {end[k]:g} mm (machine coordinates) is beyond "
-                                 f"±{COORDINATE_LIMIT:g} mm, far outside any linear-delta machine: a typo? fix "
-                                 f"the {'XYZ'[k]} word")
+            if k is not None:
+                raise self.error(no, f"the move's target {'xyz'[k]} = {end[k]:g} mm (machine coordinates) is "
+                                     f"beyond ±{lim:g} mm, far outside any linear-delta machine: a typo? fix the "
+                                     f"{'XYZ'[k]} word")
+            # From an unknown position only the words themselves can be checked.
+            k = next((k for k in range(3) if xyz[k] is not None and abs(xyz[k]) > lim), None)
+            if k is not None:
+                raise self.error(no, f"{'XYZ'[k]}{xyz[k]:g} is beyond ±{lim:g} mm, far outside any linear-delta "
+                                     f"machine: a typo? fix the {'XYZ'[k]} word")
         self.position = new
         mv.e_tok = e_tok
         mv.e_start = self.e
@@ -934,7 +940,8 @@ class GcodeState:
             if given & 3 == 0 and "I" not in arcw and "J" not in arcw:
                 raise self.error(no, f"G{motion} without end point or centre; give X/Y and I/J or R")
             start = mv.start
-            mv.known = not (any(math.isnan(v) for v in mv.end) or math.isnan(start[0]) or math.isnan(start[1]))
+            # The arc's path needs its whole start (a helix climbs from the start z).
+            mv.known = not (any(math.isnan(v) for v in mv.end) or any(math.isnan(v) for v in start))
             if mv.known:
                 mv.arcp = self._arc(no, motion, start, mv.end, arcw)
         else:

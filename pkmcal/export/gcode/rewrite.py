@@ -293,6 +293,7 @@ class _Compensator:
         self.km = [None, None, None]
         self.oc = [0, 0, 0]
         self.shift = 0                        # added line numbers
+        self.newline = "\n"                   # ends the added lines of a last line without one
 
     # -- commands -------------------------------------------------------------
 
@@ -347,6 +348,7 @@ class _Compensator:
             no += 1
             if first:
                 first = False
+                self.newline = split_terminator(text)[1] or "\n"
                 head = self._header_lines(text)
                 if head is not None:
                     lead, text = head
@@ -619,13 +621,18 @@ class _Compensator:
                 words.append(mv.extras)
             lines.append(" ".join(words))
         term = rec.term
+        # The last line of a file may have no terminator; the lines a split adds before its end
+        # still need one, or they would run together.
+        inner = term or self.newline
+        last = len(lines) - 1
         if rec.n is None:
             if rec.comment:
                 lines[0] += " " + rec.comment
-            out.extend(line + term for line in lines)
+            out.extend(line + (inner if j < last else term) for j, line in enumerate(lines))
         else:
             for j, body in enumerate(lines):
-                out.append(rec.numbered(body, rec.n + self.shift + j, rec.comment if j == 0 else ""))
+                out.append(rec.numbered(body, rec.n + self.shift + j, rec.comment if j == 0 else "",
+                                        inner if j < last else term))
             self.shift += len(lines) - 1
 
 
