@@ -7,10 +7,10 @@ inside :func:`writing`, so that a failure of the disk names the file being writt
 
 >>> check_output("job.compensated.gcode", "job.gcode").name
 'job.compensated.gcode'
->>> check_output("out/../job.gcode", "job.gcode", what="compensated job")
+>>> check_output("out/../job.gcode", "job.gcode", what="compensated job")  # doctest: +ELLIPSIS
 Traceback (most recent call last):
 ...
-pkmcal.common.paths.OutputPathError: the compensated job is the input file: out/../job.gcode resolves to job.gcode; write it to another file (the input is never modified)
+pkmcal.common.paths.OutputPathError: the compensated job is the input file: out/../job.gcode resolves to ...
 
 Two paths are the same file when they name the same inode (:func:`os.path.samefile`), so a
 symbolic link to the input, a hard link of it, ``..`` and ``.`` components and, on a

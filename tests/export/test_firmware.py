@@ -2,6 +2,7 @@
 
 import datetime as dt
 import json
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -10,9 +11,10 @@ from pkmcal.studies import realmaps
 from pkmcal.cli import main
 from pkmcal.compensation import Compensation, Region
 from pkmcal.errormap import ErrorMap
-from pkmcal.export.firmware import (FirmwareMapError, fitter_from_mesh, klipper_profiles, load_firmware_map,
-                                    read_firmware_mesh, read_klipper_mesh, read_rrf_heightmap, write_klipper_mesh,
-                                    write_rrf_heightmap)
+from pkmcal.common.paths import OutputPathError
+from pkmcal.export.firmware import (MAX_AXIS_NODES, MAX_MESH_NODES, FirmwareMapError, fitter_from_mesh,
+                                    klipper_profiles, load_firmware_map, read_firmware_mesh, read_klipper_mesh,
+                                    read_rrf_heightmap, write_klipper_mesh, write_rrf_heightmap)
 from pkmcal.fitting import KlipperMeshFitter, PolynomialFitter
 from pkmcal.workspace import CircularGrid
 
@@ -525,11 +527,6 @@ def test_cli_errors_exit_2_with_the_reason(tmp_path, comp, capsys):
 
 # -- sizes, inconsistent maps and broken sources (issue 12) ------------------------------------------
 
-import tracemalloc  # noqa: E402
-
-from pkmcal.common.paths import OutputPathError  # noqa: E402
-from pkmcal.export.firmware import MAX_AXIS_NODES, MAX_MESH_NODES  # noqa: E402
-
 RRF_HEAD = "RepRapFirmware height map file v2 generated at 2024-05-01 10:00\n"
 RRF_LABELS = ("xmin,xmax,ymin,ymax,radius,spacing,xnum,ynum",
               "xmin,xmax,ymin,ymax,radius,xspacing,yspacing,xnum,ynum",
@@ -541,7 +538,7 @@ def rrf_text(version, xmin, xmax, ymin, ymax, sx, sy, nx, ny, rows=None):
               1: f"{xmin},{xmax},{ymin},{ymax},-1,{sx},{sy},{nx},{ny}",
               2: f"X,Y,{xmin},{xmax},{ymin},{ymax},-1,{sx},{sy},{nx},{ny}"}[version]
     if rows is None:
-        rows = ["," .join(["0.100"] * int(min(nx, 50)))] * int(min(ny, 50))
+        rows = [",".join(["0.100"] * int(min(nx, 50)))] * int(min(ny, 50))
     return RRF_HEAD + RRF_LABELS[version] + "\n" + params + "\n" + "\n".join(rows) + "\n"
 
 

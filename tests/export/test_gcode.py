@@ -654,8 +654,8 @@ def _cs(text):
 
 
 @pytest.mark.parametrize("term", ["", "\n", "\r\n", "\r"])
-@pytest.mark.parametrize("first", ["G1 X10 Y10 Z5", "\ufeffG1 X10 Y10 Z5", f"N7 G1 X10 Y10 Z5*{_cs('N7 G1 X10 Y10 Z5')}",
-                                   "G1 X10 Y10 Z5 ; a move", "%"])
+@pytest.mark.parametrize("first", ["G1 X10 Y10 Z5", "\ufeffG1 X10 Y10 Z5",
+                                   f"N7 G1 X10 Y10 Z5*{_cs('N7 G1 X10 Y10 Z5')}", "G1 X10 Y10 Z5 ; a move", "%"])
 def test_a_one_line_job_keeps_its_move_out_of_the_header(first, term):
     rep = CompensateReport()
     out = "".join(compensate_lines([first + term], CURVY, report=rep))
