@@ -259,7 +259,9 @@ def evaluate_finite(points: np.ndarray, evaluate: Callable[[np.ndarray], np.ndar
     # The common case, every row finite, is told by one sum: it is non-finite as soon as one
     # coordinate is (or, harmlessly, when huge values overflow), and costs no temporary array;
     # a large evaluation is memory-bound, so a full isfinite mask would cost half as much again.
-    if len(points) and np.isfinite(np.add.reduce(points, axis=None)):
+    with np.errstate(invalid="ignore", over="ignore"):
+        total = np.add.reduce(points, axis=None)
+    if len(points) and np.isfinite(total):
         return evaluate(points)
     ok = np.isfinite(points).all(axis=1)
     out = np.full(len(points), np.nan)
