@@ -516,19 +516,21 @@ def _parse_klipper(text: str, source, profile: str | None, round_bed: bool | Non
     if version != _KLIPPER_PROFILE_VERSION:
         raise FirmwareMapError(source, f"{what} has profile version {version}; pkmcal reads Klipper's profile "
                                        f"version {_KLIPPER_PROFILE_VERSION}", line=ln, field="version")
-    nx, ln_x = opt("x_count", int)
-    ny, ln_y = opt("y_count", int)
-    for key, v, ln in (("x_count", nx, ln_x), ("y_count", ny, ln_y)):
-        if v < 2:
-            raise FirmwareMapError(source, f"{what}: {key} must be at least 2, got {v}", line=ln, field=key)
+    def pair(keys, minimum: int, rule: str):
+        # an x/y pair of whole-number options, each at least `minimum` (stated as `rule`)
+        out = []
+        for key in keys:
+            v, ln = opt(key, int)
+            if v < minimum:
+                raise FirmwareMapError(source, f"{what}: {key} must be {rule}, got {v}", line=ln, field=key)
+            out.append((v, ln))
+        return out
+
+    (nx, ln_x), (ny, _) = pair(("x_count", "y_count"), 2, "at least 2")
     if nx * ny > MAX_MESH_NODES:
         raise FirmwareMapError(source, f"{what}: x_count x y_count = {nx} x {ny} = {nx * ny:g} nodes is more than "
                                f"pkmcal reads ({MAX_MESH_NODES}): the profile is damaged", line=ln_x, field="x_count")
-    px, ln_px = opt("mesh_x_pps", int)
-    py, ln_py = opt("mesh_y_pps", int)
-    for key, v, ln in (("mesh_x_pps", px, ln_px), ("mesh_y_pps", py, ln_py)):
-        if v < 0:
-            raise FirmwareMapError(source, f"{what}: {key} must be >= 0, got {v}", line=ln, field=key)
+    (px, _), (py, _) = pair(("mesh_x_pps", "mesh_y_pps"), 0, ">= 0")
     algo, ln = opt("algo", str)
     if algo not in ("lagrange", "bicubic", "direct"):
         raise FirmwareMapError(source, f"{what}: unknown algo {algo!r} (Klipper has lagrange, bicubic, direct)",
