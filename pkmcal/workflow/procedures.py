@@ -49,7 +49,7 @@ from pkmcal.common.atomic import atomic_write
 from pkmcal.drivers.base import CompensatedMachine, DeviceError, IndicatorError, Rig
 from pkmcal.drivers.rig import rig_fingerprint
 from pkmcal.drivers.safety import SafeCompensatedMachine
-from pkmcal.session import Session
+from pkmcal.session import Session, SessionError
 from pkmcal.workspace import CircularGrid, cycle_plan
 
 __all__ = ["Z_COLUMNS", "ZScanSettings", "IndicatorRangeError", "z_plan", "run_z_scan", "datum_index",
@@ -303,8 +303,13 @@ def _read(rig: Rig, s: ZScanSettings, point: int, p: np.ndarray) -> float:
 
 def session_grid(session_or_path) -> CircularGrid:
     """The grid a z session was measured on (from its metadata)."""
-    meta = session_or_path.metadata if isinstance(session_or_path, Session) else Session.load(session_or_path).metadata
-    return CircularGrid.from_dict(meta["identity"]["grid"])
+    session = session_or_path if isinstance(session_or_path, Session) else Session.load(session_or_path)
+    grid = session.metadata.get("identity", {}).get("grid")
+    if not isinstance(grid, dict):
+        raise SessionError(f"{session.path / 'metadata.json'}: field 'identity.grid' is missing or not an object; "
+                           "it is written by the scan and names the grid the session was measured on: restore "
+                           "the file from a backup, or measure the session again")
+    return CircularGrid.from_dict(grid)
 
 
 
