@@ -62,6 +62,7 @@ _ITER_MAX = 50
 _PAIR_PRIOR = 0.05      # [mm] prior size of a rod pair's length difference (matched rod sets: 0.01-0.05 mm)
 _MIN_SEPARATION = 0.2   # pulley harmonics the planes separate less than this are not fitted
 _CHUNK = 1 << 15        # points per block of the compensation (arrays that stay in cache)
+_PLANE_TERMS = ("z offset", "z slope x", "z slope y", "x shift", "y shift", "rotation")
 
 
 def tower_frames(geometry: DeltaGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -612,6 +613,11 @@ class CarriageFit:
         (``amplitude_std`` [mm], ``phase_std`` [deg]).
     sigma : dict
         The noise level per direction the fit weighted by [mm].
+    plane_errors : list of dict
+        Per plane above the lowest and term (``"z offset"`` [mm], ``"z slope x"``, ``"z slope y"`` [deg],
+        ``"x shift"``, ``"y shift"`` [mm], ``"rotation"`` [deg]): the set-up error fitted (``value``, as
+        the maps see it: observed minus machine) and its standard uncertainty (``std``); empty when not
+        fitted.
     """
 
     def __init__(self, **fields):
@@ -780,7 +786,9 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
                  pulley_period: float = 40.0, harmonics: int = 2, residual: str | None = "bicubic",
                  tools: Mapping | None = None, effector_center=None, rod_spacing=50.0, rotation: bool | None = None,
                  xy_tool: str = "laser", z_tool: str = "indicator", tool: str | None = None,
-                 smoothing: float = 0.1, frame_scale: float = 2.0, alternations: int = 3, iterations: int = 1,
+                 smoothing: float = 0.03, frame_scale: float = 2.0, alternations: int = 3, iterations: int = 1,
+                 plane_errors: bool = True, plane_height_sigma: float = 0.003, plane_tilt_sigma: float = 0.002,
+                 plane_shift_sigma: float = 0.005, plane_rotation_sigma: float = 0.003,
                  z_range: tuple[float, float] | None = None, meta: dict | None = None) -> CarriageCompensation:
     """Fit the carriage-space compensation to error maps on two or more planes.
 
@@ -822,7 +830,9 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
         reference TCP). :meth:`CarriageCompensation.with_tool` changes it.
     smoothing : float
         Prior standard deviation of the splines' second differences of coefficients [mm]: how rough
-        a tower's errors may be from one knot to the next where the data say little.
+        a tower's errors may be from one knot to the next where the data say little. The default is
+        the size of the rail errors real towers have, at 40 mm knots: a 0.05 mm bow over a 500 mm rail
+        gives 0.003 mm, a rail profile of 0.01 mm rms in waves of 150 mm and longer up to 0.03 mm.
     frame_scale : float
         Prior size of the common field [mm]. What is the same on every plane at a grid point can be
         the towers' or the frame's; the towers take it where it costs their smoothness little (an
@@ -832,6 +842,23 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
     iterations : int
         Gauss-Newton iterations per tower fit (each fit starts where the last one stopped: more change
         the result less than the alternations do).
+    plane_errors : bool
+        Fit each plane's set-up errors beside the machine (every plane but the lowest, whose datum touch
+        and board datum define z = 0 and the x-y frame): its height error and tilt (z maps), its
+        re-placement shift and turn (x-y maps), each with the prior of the set-up's tolerance below. A
+        plate's height is known to a few micrometres, which is as large as what the towers leave between
+        planes; the towers cannot mimic an error of one plane alone (the planes' carriage bands overlap),
+        so the data tell them apart (docs/volumetric.md, "The carriage-space scheme").
+    plane_height_sigma : float
+        Standard uncertainty of a plane's height at the grid centre [mm] (gauge blocks, temperature,
+        micrometer: about 0.002-0.003 mm for a plate on grade-0 stacks).
+    plane_tilt_sigma : float
+        Standard uncertainty of a plane's tilt, per axis [deg] (the plate's wedge and the stacks'
+        contacts: about 0.002 deg).
+    plane_shift_sigma : float
+        Re-placement repeatability of the board against the stops, per axis [mm].
+    plane_rotation_sigma : float
+        Re-placement repeatability of the board's turn [deg].
     z_range : (lo, hi), optional
         The machine's z range [mm]: planes outside it are refused.
     meta : dict, optional
@@ -860,6 +887,12 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
             raise ValueError(f"{name} must be a whole number >= 1, got {v!r}")
     smoothing = positive(smoothing, "smoothing", unit="mm")
     frame_scale = positive(frame_scale, "frame_scale", unit="mm")
+    plane_sigmas = None
+    if plane_errors:
+        plane_sigmas = (positive(plane_height_sigma, "plane_height_sigma", unit="mm"),
+                        math.radians(positive(plane_tilt_sigma, "plane_tilt_sigma", unit="deg")),
+                        positive(plane_shift_sigma, "plane_shift_sigma", unit="mm"),
+                        math.radians(positive(plane_rotation_sigma, "plane_rotation_sigma", unit="deg")))
     tools = dict(tools or {})
     if tool is None and "work" in tools:
         tool = "work"
@@ -903,9 +936,10 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
                          f"(knot spacing {knot_spacing:g} mm over carriage ranges of "
                          f"{', '.join(f'{hi - lo:.0f}' for lo, hi in q_range)} mm); measure finer grids or "
                          "raise knot_spacing")
-    fitter = _Fitter(model, data, lever, smoothing, rotation, residual, planes, frame_scale)
-    fit = fitter.run(alternations, iterations)
     region = _region_of(planes)
+    fitter = _Fitter(model, data, lever, smoothing, rotation, residual, planes, frame_scale,
+                     _plane_design(data, planes, region.center, plane_sigmas))
+    fit = fitter.run(alternations, iterations)
     model.region = region
     model._tables = {}
     volume = Volume(region, planes[0].height, planes[-1].height)
@@ -969,19 +1003,52 @@ def _region_of(planes: list[PlaneMaps]) -> Region:
     return Region(c, float(np.hypot(pts[:, 0] - c[0], pts[:, 1] - c[1]).max()))
 
 
+def _plane_design(data: _Data, planes: list[PlaneMaps], center, sigmas):
+    """The planes' set-up errors as linear terms of the observations: (n_obs, m) design, (m,) prior
+    standard deviations, and their (plane index, term) labels; None without them.
+
+    Per plane above the lowest: z offset [mm] and slopes in x and y [rad] about the grid centre on its
+    z observations; shift in x and y [mm] and a turn [rad] about the grid centre on its x-y ones."""
+    if sigmas is None or len(planes) < 2:
+        return None
+    s_h, s_t, s_s, s_r = sigmas
+    dx = data.commands[:, 0] - center[0]
+    dy = data.commands[:, 1] - center[1]
+    cols, prior, labels = [], [], []
+    n = len(data.observed)
+    for i in range(1, len(planes)):
+        on = data.plane == i
+        zr, xr, yr = on & (data.axis == 2), on & (data.axis == 0), on & (data.axis == 1)
+        terms = []
+        if zr.any():
+            terms += [(0, zr * 1.0, s_h), (1, zr * dx, s_t), (2, zr * dy, s_t)]
+        if xr.any() or yr.any():
+            terms += [(3, xr * 1.0, s_s), (4, yr * 1.0, s_s), (5, yr * dx - xr * dy, s_r)]
+        for t, col, sd in terms:
+            cols.append(col)
+            prior.append(sd)
+            labels.append((i, t))
+    if not cols:
+        return None
+    return np.column_stack(cols).reshape(n, -1), np.asarray(prior), labels
+
+
 class _Fitter:
     """Gauss-Newton on the tower parameters, alternated with the common field's 2-D fit."""
 
     def __init__(self, model: CarriageModel, data: _Data, lever, smoothing, rotation, residual, planes,
-                 frame_scale):
+                 frame_scale, plane_design=None):
         self.frame_scale = frame_scale
+        self.G, self.G_prior, self.G_labels = plane_design if plane_design is not None else (None, None, [])
+        self.nu = np.zeros(0 if self.G is None else self.G.shape[1])
         self.m, self.data, self.lever = model, data, lever
         self.smoothing, self.rotation, self.residual_scheme = smoothing, rotation, residual
         self.planes = planes
         self.sizes = [model.tower_size(k) for k in range(3)]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)])
         self.n_tower = int(self.offsets[-1])
-        self.n = self.n_tower + 3 + (3 if rotation else 0)
+        self.n_machine = self.n_tower + 3 + (3 if rotation else 0)
+        self.n = self.n_machine + len(self.nu)
         self.sigma = np.full(3, 0.005)
         self.field = np.zeros((len(data.unique), 3))     # the common field at each command (current R)
         self.iterations = 0
@@ -993,13 +1060,14 @@ class _Fitter:
         t = np.concatenate(self.m.coefficients + [self.m.rod_length_error])
         if self.rotation:
             t = np.concatenate([t, self.m.pair_difference])
-        return t
+        return np.concatenate([t, self.nu])
 
     def set_theta(self, t: np.ndarray) -> None:
         self.m.coefficients = [t[self.offsets[k]:self.offsets[k + 1]].copy() for k in range(3)]
         self.m.rod_length_error = tuple(t[self.n_tower:self.n_tower + 3])
         if self.rotation:
             self.m.pair_difference = tuple(t[self.n_tower + 3:self.n_tower + 6])
+        self.nu = t[self.n_machine:].copy()
         self.m._tables = {}
 
     def penalty(self) -> np.ndarray:
@@ -1019,7 +1087,10 @@ class _Fitter:
         # wander to tenths of a mm, which moves every other tool by as much.
         diag = np.full(self.n, 1.0 / 10.0 ** 2)
         if self.rotation:
-            diag[self.n_tower + 3:] = 1.0 / _PAIR_PRIOR ** 2
+            diag[self.n_tower + 3:self.n_tower + 6] = 1.0 / _PAIR_PRIOR ** 2
+        # The planes' set-up errors: their tolerances (the gauge blocks, the wedge, the stops).
+        if self.G is not None:
+            diag[self.n_machine:] = 1.0 / self.G_prior ** 2
         # A pulley harmonic that has the same phase on every plane is, at each x-y, the same on every
         # plane: the common field holds it exactly, so it is held at zero and left to that field.
         for k in range(3):
@@ -1039,6 +1110,9 @@ class _Fitter:
             pos = pos + np.cross(om, lev)[np.arange(len(pos)), self.data.axis]
         if with_field:
             pos = pos + self.field[self.data.index, self.data.axis]
+        if self.G is not None:
+            # the planes' set-up errors are in the maps, not in the machine: always part of what is observed
+            pos = pos + self.G @ self.nu
         return pos, ref, omega, extra
 
     def jacobian(self, ref, extra) -> np.ndarray:
@@ -1075,6 +1149,8 @@ class _Fitter:
             for k in range(3):
                 dw = Ainv[data.index, :, k] / m.rod_spacing[k]    # d omega / d d_k, (n_obs, 3)
                 J[:, self.n_tower + 3 + k] = np.cross(dw, lev)[rows, data.axis]
+        if self.G is not None:
+            J[:, self.n_machine:] = self.G
         return J
 
     def split(self, a: np.ndarray) -> np.ndarray:
@@ -1102,10 +1178,26 @@ class _Fitter:
             self.iterations += 1
             if np.abs(step).max() < 1e-7:
                 break
-        pos, *_ = self.predict()
-        res = self.data.observed - pos
-        self.sigma = np.array([max(float(np.sqrt(np.mean(res[self.data.axis == j] ** 2))), 1e-4)
-                               if np.any(self.data.axis == j) else 0.005 for j in range(3)])
+        self.sigma = self.noise()
+
+    def noise(self) -> np.ndarray:
+        """(3,) noise per direction [mm] from the part of the residual that differs between the planes.
+
+        The part common to the planes at a grid point is the common field's, which lags the towers by
+        one alternation (before the first field fit it is the whole frame, tenths of a mm); the
+        differences are what the towers must explain, and their rms, scaled by ``1 / sqrt(1 - 1 / n)``
+        for a group of n planes, is the maps' noise plus what the model cannot hold."""
+        pos, *_ = self.predict(with_field=False)
+        res = self.data.project(self.data.observed - pos)
+        n = self.data.group_size[self.data.group]
+        shared = n >= 2
+        out = np.full(3, 0.005)
+        for j in range(3):
+            sel = shared & (self.data.axis == j)
+            if sel.any():
+                var = np.sum(res[sel] ** 2) / np.sum(1.0 - 1.0 / n[sel])
+                out[j] = max(float(np.sqrt(var)), 1e-4)
+        return out
 
     def fit_field(self) -> None:
         """The common field: the tower fit's residual, moved to the lattice and averaged over the planes."""
@@ -1193,7 +1285,14 @@ class _Fitter:
                 ecc.append({**e, "amplitude_std": float(np.sqrt(ga @ C @ ga)),
                             "phase_std": float(math.degrees(np.sqrt(gp @ C @ gp)))})
         i0 = self.n_tower
+        plane_err = []
+        for (i, term), v, sd in zip(self.G_labels, self.nu, std[self.n_machine:]):
+            scale = math.degrees(1.0) if term in (1, 2, 5) else 1.0
+            plane_err.append({"height": self.planes[i].height, "term": _PLANE_TERMS[term],
+                              "unit": "deg" if scale != 1.0 else "mm", "value": float(v * scale),
+                              "std": float(sd * scale)})
         return CarriageFit(
+            plane_errors=plane_err,
             rms=rms, rms_towers=rms_t, per_plane=per_plane, iterations=self.iterations,
             rod_length_error=[float(v) for v in self.m.rod_length_error],
             rod_length_error_std=std[i0:i0 + 3].tolist(),

@@ -61,8 +61,11 @@ def _errors(comp, oracle, h, extrapolate=False):
     return np.abs(got - truth).mean(axis=0), np.abs(truth).mean(axis=0)
 
 
+# z at the top plane to 0.003 mm: the fit takes each plane's set-up error (height, tilt) with the plate's
+# tolerance as its prior, and the top plane's carriage heights no other plane sees, so the data tell its
+# height error from the towers' upper ends only weakly (these maps have none; the fit shrinks it to ~2 um)
 @pytest.mark.parametrize("h, xy, z", [(0, 0.006, 0.002), (50, 0.015, 0.008), (100, 0.006, 0.002),
-                                      (150, 0.015, 0.008), (200, 0.006, 0.002)])
+                                      (150, 0.015, 0.008), (200, 0.006, 0.003)])
 def test_three_planes_against_truth(three, twin, h, xy, z):
     err, before = _errors(three, twin[1], h)
     assert err[0] < xy and err[1] < xy and err[2] < z, (h, err)

@@ -79,7 +79,9 @@ def test_tools_against_truth(comp, twin, h):
     measured within the lever of a rotation no map sees (the rod-pair differences' tolerance)."""
     _, off, orc = twin
     t = _targets(h, seed=int(h))
-    for tool, axes, tol in (("laser", [0, 1], 0.003), ("indicator", [2], 0.0015),
+    # the indicator at the top plane to 0.0025 mm: that plane's height error is fitted with the plate's
+    # tolerance as its prior and only weakly told from the towers' upper ends (test_carriage.py)
+    for tool, axes, tol in (("laser", [0, 1], 0.003), ("indicator", [2], 0.0015 if h < 200 else 0.0025),
                             ("work", [0, 1, 2], 0.01), (None, [0, 1, 2], 0.01)):
         got = comp.with_tool(tool).command_from_physical(t)
         truth = orc[tool].command_from_physical(t + (off[tool] if tool else 0.0))
