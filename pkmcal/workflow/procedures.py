@@ -43,11 +43,11 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.images import encode_png
 from pkmcal.drivers.base import CompensatedMachine, DeviceError, IndicatorError, Rig
 from pkmcal.drivers.rig import rig_fingerprint
 from pkmcal.drivers.safety import SafeCompensatedMachine
@@ -356,7 +356,7 @@ XY_COLUMNS = ["phase", "cycle", "direction", "seq", "point", "x", "y", "z", "las
 IMAGE_STORAGE = ("full", "crop", "none")
 """How an x-y scan stores its images (:class:`XYScanSettings` ``image_storage``):
 
-- ``"full"``: both images of every stop, lossless, as the camera gave them (about 530 KB a stop
+- ``"full"``: both images of every stop, lossless, as the camera gave them (about 570 KB a stop
   for the simulated 700 x 875 px camera);
 - ``"crop"``: the same images, but only a ``crop_px`` square around the laser spot is kept; the
   rest of each image is stored as one flat grey level (the median of the kept square), which PNG
@@ -522,16 +522,12 @@ def xy_plan(grid: CircularGrid, cycles: int, directions: str) -> list[tuple]:
 
 
 def _write_png(path, image, compression: int, flat: bool = False) -> None:
-    # Huffman-only: the images are sensor-noisy, so deflate's matching gains little and costs time.
-    # A cropped image (``flat``) is mostly one grey level: run-length matching stores that part in
-    # a few bytes and costs no more time (measured on the simulated camera's images: 87 KB instead
-    # of 262 KB for a 440 px square, the same encoding time).
-    strategy = cv2.IMWRITE_PNG_STRATEGY_RLE if flat else cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression),
-                                           cv2.IMWRITE_PNG_STRATEGY, strategy])
-    if not ok:
-        raise RuntimeError(f"could not encode the image for {path}")
-    atomic_write(path, buf.tobytes())
+    # encode_png: Up-filtered rows, which read back in 1.7 ms CPU against 2.8 ms for the same
+    # image written by OpenCV with its adaptive Average / Paeth rows (decoding was a third of a
+    # grid point's processing), for 5 % more bytes; Huffman-only deflate for the sensor noise,
+    # run-length for a cropped image (``flat``: mostly one grey level, stored in a few bytes).
+    # Measured on the simulated camera's 700 x 875 images, 2026-12-21, shared 2-core machine, load 5.
+    atomic_write(path, encode_png(image, compression=compression, mostly_flat=flat))
 
 
 def run_xy_scan(rig: Rig, session_path, grid: CircularGrid, *, cycles: int = 6, directions: str = "blocks",
