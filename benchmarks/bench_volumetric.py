@@ -8,8 +8,9 @@ Protocol (issue 11), every scheme on the same measured planes and the same verif
   along the z scan's path, x-y by the direct measurement model of pkmcal.studies.truth (the laser
   spot's true board position plus 3 um of localisation noise: not the image pipeline, which
   benchmarks/bench_vision.py measures), one x-y datum (the lowest plane's) and absolute z;
-- schemes: the per-plane blend (linear, cubic), the carriage-space scheme, the hybrid (geometry from
-  all planes plus blended residuals), the single-plane calibration of the lowest plane (the paper's
+- schemes: the per-plane blend (linear, cubic), the carriage-space scheme (with each plane's set-up errors
+  fitted, its default), the same with its smoothing chosen by leaving each plane out ("carriage-cv"), the
+  hybrid (geometry from all planes plus blended residuals), the single-plane calibration of the lowest plane (the paper's
   method), the single-plane oracle (the exact inverse of the lowest plane as a 2-D compensation: the
   best any single-plane calibration can do) and the 3-D oracle (the noise floor);
 - verification by ground truth (pkmcal.studies.volumetric.verify_heights): the x-y path of the laser
@@ -66,7 +67,8 @@ from pkmcal.volumetric.carriage import fit_carriage
 from pkmcal.workspace import CircularGrid
 
 MACHINE = "paper_like"
-SCHEMES = ("blend-linear", "blend-cubic", "carriage", "hybrid3d")
+SCHEMES = ("blend-linear", "blend-cubic", "carriage", "carriage-cv", "hybrid3d")
+SPEED_SCHEMES = ("blend-linear", "blend-cubic", "carriage", "hybrid3d")
 
 
 def _r(v, n=4):
@@ -137,7 +139,11 @@ def main():
     out["verify_wall_s"] = round(time.perf_counter() - t, 1)
     s3 = summarise(tab3, list(comps3), heights)
     best = best_of(s3, SCHEMES)
-    out["planes_3"] = {"heights_mm": [0, 100, 200], "schemes": s3, "best_scheme": best}
+    out["planes_3"] = {"heights_mm": [0, 100, 200], "schemes": s3, "best_scheme": best,
+                       "carriage_plane_errors": comps3["carriage"].fit.plane_errors,
+                       "carriage_cv_scores": [{"smoothing": r["smoothing"], "score": _r(r["score"], 2),
+                                               "per_plane": [_r(p["score"], 2) for p in r["per_plane"]]}
+                                              for r in comps3["carriage-cv"].fit.smoothing_cv]}
     worst = {d: s3[best][d]["worst_mean_abs_mm"] for d in "xyz"}
     out["targets_3_planes"] = {
         "best_worst_mean_abs_mm": worst,
@@ -176,7 +182,8 @@ def main():
     # ---- 4 planes at uneven spacing (beyond the issue's protocol): what a plane spacing that no single
     # rail wavelength aliases gives, at 4/3 of the scans
     planes4 = direct_planes(rig, plane_setups([0, 70, 130, 200]), grid, cycles=2)
-    comps4 = fit_volumetric(planes4, spec.nominal, schemes=("carriage", "blend-linear"), single_plane=False)
+    comps4 = fit_volumetric(planes4, spec.nominal, schemes=("carriage", "carriage-cv", "blend-linear"),
+                            single_plane=False)
     comps4["oracle"] = "oracle"
     tab4 = _verify(rig, comps4, vgrid, heights, before=False)
     s4 = summarise(tab4, list(comps4), heights)
@@ -302,7 +309,7 @@ def _speed(planes, spec, R):
         c.command_from_physical(np.column_stack([targets[:, :2], np.zeros(n)]), extrapolate=True)
 
     out["single-plane (baseline)"] = run(single)
-    for name in SCHEMES:
+    for name in SPEED_SCHEMES:
         def f(name=name):
             comp = fit_volumetric(planes, spec.nominal, schemes=(name,), single_plane=False)[name]
             comp.command_from_physical(targets)

@@ -244,6 +244,8 @@ def fit_volumetric(planes: Sequence[PlaneMaps], nominal, *, schemes: Sequence[st
         The controller's geometry (for the carriage and hybrid schemes).
     schemes : sequence of str
         Among :data:`VOLUMETRIC_SCHEMES`; "blend-cubic" is skipped with fewer than three planes.
+        ``"carriage-cv"``: the carriage scheme with its smoothing chosen by leaving each plane out
+        (``fit_carriage(smoothing="cv")``, three planes or more; skipped with fewer).
     scheme_2d : str
         The 2-D scheme of the per-plane fits and residuals.
     single_plane : bool
@@ -266,10 +268,15 @@ def fit_volumetric(planes: Sequence[PlaneMaps], nominal, *, schemes: Sequence[st
                 out[name] = fit_blend(planes, scheme_2d, "cubic", z_range=z_range)
         elif name == "carriage":
             out[name] = fit_carriage(planes, nominal, residual=scheme_2d, z_range=z_range)
+        elif name == "carriage-cv":
+            if len(planes) >= 3:
+                out[name] = fit_carriage(planes, nominal, residual=scheme_2d, z_range=z_range,
+                                         smoothing="cv")
         elif name == "hybrid3d":
             out[name] = fit_hybrid3d(planes, nominal, scheme_2d, z_range=z_range)
         else:
-            raise ValueError(f"unknown volumetric scheme {name!r}; choose among {', '.join(VOLUMETRIC_SCHEMES)}")
+            raise ValueError(f"unknown volumetric scheme {name!r}; choose among {', '.join(VOLUMETRIC_SCHEMES)} "
+                             "or 'carriage-cv'")
     if single_plane:
         low = planes[0]
         out["single-plane"] = Compensation(**fit_plane(low, scheme_2d), region=plane_region(low),

@@ -49,7 +49,7 @@ from pkmcal.kinematics import DeltaGeometry, UnreachableError, sphere_intersecti
 from pkmcal.volumetric.base import PlaneMaps, Volume, VolumetricCompensation, check_planes, register_volumetric
 
 __all__ = ["CarriageModel", "CarriageCompensation", "CarriageFit", "fit_carriage", "tower_frames",
-           "pulley_separation"]
+           "pulley_separation", "smoothing_scores", "SMOOTHING_CANDIDATES"]
 
 _TOWERS = "ABC"
 _DIRS = "xyz"
@@ -62,6 +62,8 @@ _ITER_MAX = 50
 _PAIR_PRIOR = 0.05      # [mm] prior size of a rod pair's length difference (matched rod sets: 0.01-0.05 mm)
 _MIN_SEPARATION = 0.2   # pulley harmonics the planes separate less than this are not fitted
 _CHUNK = 1 << 15        # points per block of the compensation (arrays that stay in cache)
+SMOOTHING_CANDIDATES = (0.01, 0.03, 0.1)
+"""The ``smoothing`` values [mm] ``fit_carriage(smoothing="cv")`` chooses among by leaving each plane out."""
 _PLANE_TERMS = ("z offset", "z slope x", "z slope y", "x shift", "y shift", "rotation")
 
 
@@ -786,7 +788,7 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
                  pulley_period: float = 40.0, harmonics: int = 2, residual: str | None = "bicubic",
                  tools: Mapping | None = None, effector_center=None, rod_spacing=50.0, rotation: bool | None = None,
                  xy_tool: str = "laser", z_tool: str = "indicator", tool: str | None = None,
-                 smoothing: float = 0.03, frame_scale: float = 2.0, alternations: int = 3, iterations: int = 1,
+                 smoothing: float | str = 0.03, frame_scale: float = 2.0, alternations: int = 3, iterations: int = 1,
                  plane_errors: bool = True, plane_height_sigma: float = 0.003, plane_tilt_sigma: float = 0.002,
                  plane_shift_sigma: float = 0.005, plane_rotation_sigma: float = 0.003,
                  z_range: tuple[float, float] | None = None, meta: dict | None = None) -> CarriageCompensation:
@@ -833,6 +835,10 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
         a tower's errors may be from one knot to the next where the data say little. The default is
         the size of the rail errors real towers have, at 40 mm knots: a 0.05 mm bow over a 500 mm rail
         gives 0.003 mm, a rail profile of 0.01 mm rms in waves of 150 mm and longer up to 0.03 mm.
+        ``"cv"`` (three planes or more): chosen among :data:`SMOOTHING_CANDIDATES` by leaving each
+        plane out in turn, fitting the others and scoring the plane left out (its residuals, less its
+        own set-up terms, over the noise of each direction); the scores are in ``fit.smoothing_cv``.
+        It costs a fit per plane and candidate (some 3 s for three planes).
     frame_scale : float
         Prior size of the common field [mm]. What is the same on every plane at a grid point can be
         the towers' or the frame's; the towers take it where it costs their smoothness little (an
@@ -885,6 +891,24 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
         v = locals()[name]
         if isinstance(v, bool) or int(v) != v or v < 1:
             raise ValueError(f"{name} must be a whole number >= 1, got {v!r}")
+    if isinstance(smoothing, str):
+        if smoothing != "cv":
+            raise ValueError(f"smoothing must be a positive number [mm] or 'cv', got {smoothing!r}")
+        if len(planes) < 3:
+            raise ValueError(f"smoothing='cv' leaves each plane out and fits the others, which needs three planes "
+                             f"or more; {len(planes)} given: give smoothing as a number [mm] (default 0.03)")
+        kw = dict(knot_spacing=knot_spacing, pulley_period=pulley_period, harmonics=harmonics, residual=residual,
+                  tools=tools, effector_center=effector_center, rod_spacing=rod_spacing, rotation=rotation,
+                  xy_tool=xy_tool, z_tool=z_tool, tool=tool, frame_scale=frame_scale, alternations=alternations,
+                  iterations=iterations, plane_errors=plane_errors, plane_height_sigma=plane_height_sigma,
+                  plane_tilt_sigma=plane_tilt_sigma, plane_shift_sigma=plane_shift_sigma,
+                  plane_rotation_sigma=plane_rotation_sigma, z_range=z_range)
+        cv = smoothing_scores(planes, nominal, SMOOTHING_CANDIDATES, **kw)
+        best = min(cv, key=lambda r: r["score"])["smoothing"]
+        comp = fit_carriage(planes, nominal, smoothing=best, meta=meta, **kw)
+        comp.fit.smoothing_cv = cv
+        comp.meta["fit"]["smoothing_cv"] = cv
+        return comp
     smoothing = positive(smoothing, "smoothing", unit="mm")
     frame_scale = positive(frame_scale, "frame_scale", unit="mm")
     plane_sigmas = None
@@ -947,6 +971,70 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
     meta["fit"] = fit.to_dict()
     return CarriageCompensation(model, volume, [p.describe() for p in planes], meta, tools=tools, tool=tool,
                                 fit=fit)
+
+
+def smoothing_scores(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, candidates: Sequence[float] = SMOOTHING_CANDIDATES,
+                     **kwargs) -> list[dict]:
+    """Leave-one-plane-out scores of :func:`fit_carriage`'s ``smoothing``: chosen from the measured planes only.
+
+    For each candidate and each plane, the other planes are fitted and the plane left out is predicted:
+    its observed physical positions less the fitted map's, with the plane's own set-up terms (z offset
+    and tilt, x-y shift and turn: what no other plane can know) taken out by least squares. The score is
+    the mean over the planes and directions of that residual's mean square over the direction's noise
+    squared (the full fit's between-plane noise estimate), so 1 is a prediction to the noise.
+
+    What this can and cannot see: a tower error of a period that divides every plane spacing looks the
+    same on the planes fitted and on the one left out, so no score sees it (docs/volumetric.md).
+
+    Parameters
+    ----------
+    planes : sequence of PlaneMaps
+        Three or more planes.
+    nominal : DeltaGeometry
+    candidates : sequence of float
+        ``smoothing`` values [mm].
+    **kwargs
+        The other arguments of :func:`fit_carriage` (not ``smoothing``).
+
+    Returns
+    -------
+    list of dict
+        Per candidate: ``smoothing`` [mm], ``score`` (dimensionless) and ``per_plane`` (height, score).
+    """
+    planes = check_planes(planes, minimum=3, directions="", z_range=kwargs.get("z_range"))
+    kwargs = {k: v for k, v in kwargs.items() if k != "meta"}
+    full = fit_carriage(planes, nominal, smoothing=float(candidates[len(candidates) // 2]), **kwargs)
+    sigma = np.array([full.fit.sigma[d] for d in _DIRS])
+    lever_xy = full.model.effector_center * 0.0
+    out = []
+    for s in candidates:
+        per = []
+        for i, held in enumerate(planes):
+            rest = [p for j, p in enumerate(planes) if j != i]
+            comp = fit_carriage(rest, nominal, smoothing=float(s), **kwargs)
+            tools = comp.tools
+            xy_off = np.asarray(tools.get(kwargs.get("xy_tool", "laser"), lever_xy), dtype=float)
+            z_off = np.asarray(tools.get(kwargs.get("z_tool", "indicator"), lever_xy), dtype=float)
+            terms = []
+            for j, d in enumerate(_DIRS):
+                m = getattr(held, d)
+                if m is None:
+                    continue
+                ok = m.usable
+                pts = np.asarray(m.points, dtype=float)[ok]
+                obs = pts[:, j] - np.asarray(m.deviation, dtype=float)[ok]
+                pred = comp.model.physical_from_command(pts, z_off if d == "z" else xy_off, exact=True)[:, j]
+                r = obs - pred
+                # the plane's own set-up terms: a z offset and tilt, an x or y offset (and its share of a turn)
+                if d == "z":
+                    A = np.column_stack([np.ones(len(pts)), pts[:, 0], pts[:, 1]])
+                else:
+                    A = np.column_stack([np.ones(len(pts)), pts[:, 1] if d == "x" else pts[:, 0]])
+                r = r - A @ np.linalg.lstsq(A, r, rcond=None)[0]
+                terms.append(float(np.mean(r ** 2)) / sigma[j] ** 2)
+            per.append({"height": held.height, "score": float(np.mean(terms))})
+        out.append({"smoothing": float(s), "score": float(np.mean([p["score"] for p in per])), "per_plane": per})
+    return out
 
 
 def pulley_separation(heights: Sequence[float], period: float, harmonics: int) -> list[float]:

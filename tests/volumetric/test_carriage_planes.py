@@ -86,3 +86,35 @@ def test_bad_plane_sigma_refused():
     planes = [_plane(oracle, h, rng) for h in (0.0, 200.0)]
     with pytest.raises(ValueError, match="plane_height_sigma"):
         fit_carriage(planes, world.spec.nominal, plane_height_sigma=0.0)
+
+
+def test_smoothing_chosen_by_leaving_planes_out():
+    """smoothing='cv': one score per candidate, the fit made with the best; refused with two planes."""
+    world = SimWorld("paper_like")
+    oracle = OracleCompensation(world)
+    rng = np.random.default_rng(3)
+    g = 20.0
+    planes = []
+    for h in (0.0, 100.0, 200.0):
+        grid = CircularGrid(127.49, g, z=h)
+        pts = grid.points
+        phys = oracle.physical_from_command(pts)
+        n = len(pts)
+        maps = {d: ErrorMap(d, pts, pts[:, j] - phys[:, j] + rng.normal(0.0, NOISE[j], n), np.zeros(n),
+                            np.ones(n, int), np.zeros(n, int), np.full(n, "", dtype=object),
+                            {"grid": grid.to_dict(), "source": f"synthetic {d} map at z = {h:g}"})
+                for j, d in enumerate("xyz")}
+        planes.append(PlaneMaps(h, **maps))
+    comp = fit_carriage(planes, world.spec.nominal, smoothing="cv", knot_spacing=60.0)
+    cv = comp.fit.smoothing_cv
+    assert [r["smoothing"] for r in cv] == [0.01, 0.03, 0.1]
+    assert all(len(r["per_plane"]) == 3 and r["score"] > 0 for r in cv)
+    best = min(cv, key=lambda r: r["score"])["smoothing"]
+    assert comp.meta["fit"]["smoothing_cv"] == cv
+    again = fit_carriage(planes, world.spec.nominal, smoothing=best, knot_spacing=60.0)
+    t = CircularGrid(100.0, 25.0, z=50.0).points
+    np.testing.assert_allclose(comp.deviation(t), again.deviation(t), atol=1e-12)
+    with pytest.raises(ValueError, match="three planes"):
+        fit_carriage(planes[:2], world.spec.nominal, smoothing="cv")
+    with pytest.raises(ValueError, match="'cv'"):
+        fit_carriage(planes, world.spec.nominal, smoothing="auto")
