@@ -20,6 +20,19 @@ is then σ sqrt(2 / π): the mean |noise| at the scored points, which no scheme
 can predict (:func:`floor_table` puts each scheme's error beside it as a ratio).
 The bundled set holds 8 maps; the issue's authors compared 47 to 59 maps that
 are not in the repository.
+
+That floor is a bare one: the held-out point's own noise. A prediction from
+noisy training points carries their noise too, and a firmware probes a mesh
+row by row along x in alternate directions (a serpentine), so whatever the
+probe reads differently when it travels the other way flips sign from one row
+to the next. The headline protocol fits every second row, all probed in one
+direction, and scores the rows between them, probed in the other: that part
+of the readings is invisible to every fit and doubles on the scored rows.
+Repeat maps do not see it either (it repeats from session to session and
+cancels in their difference). :func:`direction_term` measures it on a whole map
+and :func:`scheme_floor` gives each scheme's own floor: what it scores, on the
+same split, on readings that are only the probe's noise and that direction
+term (a bed it reproduces exactly).
 """
 
 from __future__ import annotations
@@ -34,10 +47,10 @@ from scipy.spatial import cKDTree
 
 from pkmcal.errormap import ErrorMap
 from pkmcal.export.firmware import load_firmware_map
-from pkmcal.studies.evaluate import pooled
+from pkmcal.studies.evaluate import held_out_grid, map_lattice, pooled
 
 __all__ = ["REAL_MAPS_DIR", "MACHINES", "FLOOR_REMOVED", "list_real_maps", "real_map_path", "load_real_map",
-           "machine_of", "noise_floor", "floor_table"]
+           "machine_of", "noise_floor", "floor_table", "DIRECTION_SURFACE_DEGREE", "direction_term", "scheme_floor"]
 
 REAL_MAPS_DIR = Path(__file__).resolve().parents[2] / "data" / "heightmaps"
 """Where the maps are: ``<repository>/data/heightmaps``."""
@@ -223,3 +236,115 @@ def floor_table(frame: pd.DataFrame, floor: dict, metric: str = "mean_abs") -> p
     out = f.groupby("scheme", sort=False).agg(maps=("source", "nunique"), **{f"median_{metric}_mm": (metric, "median")},
                                               median_floor_mm=("floor", "median"), median_ratio=("ratio", "median"))
     return out.reset_index().sort_values("median_ratio", kind="stable").reset_index(drop=True)
+
+
+DIRECTION_SURFACE_DEGREE = 4
+"""Degree of the x-y polynomial that stands for the bed while :func:`direction_term` is estimated."""
+
+
+def direction_term(emap: ErrorMap, degree: int = DIRECTION_SURFACE_DEGREE) -> dict:
+    """The part of a mesh's readings that flips sign with the probing direction of its row.
+
+    Klipper and RepRapFirmware probe a mesh row by row (rows of constant y),
+    each row along x in the direction opposite to the last. A reading that
+    depends on the travel direction (a probe that triggers late, an effector
+    that tilts with the move) then differs by ``d_j (a + b x)`` between rows,
+    ``d_j = +1, -1, +1, ...`` alternating with the row index j. It is fitted
+    here by least squares on all usable nodes together with a polynomial of
+    ``degree`` in x-y for the bed (which cannot alternate from row to row).
+
+    Parameters
+    ----------
+    emap : ErrorMap
+        A z map on a lattice (:func:`pkmcal.studies.evaluate.map_lattice`).
+    degree : int
+        Degree of the bed's polynomial.
+
+    Returns
+    -------
+    dict
+        ``offset_mm`` (a), ``slope_mm_per_m`` (b, per metre of x), their standard
+        errors ``offset_se_mm`` and ``slope_se_mm_per_m``; ``direction`` (N,) int,
+        d_j of every point (0 where not usable); ``term_mm`` (N,) d_j (a + b x) [mm]
+        (0 where not usable); ``rms_mm`` its rms over the usable points;
+        ``residual_rms_mm`` what the polynomial and the term leave.
+    """
+    ij, _, _ = map_lattice(emap)
+    use = np.asarray(emap.usable, bool)
+    xy = np.asarray(emap.points, dtype=float)[use, :2]
+    z = np.asarray(emap.deviation, dtype=float)[use]
+    j = ij[use, 1]
+    d = np.where((j - j.min()) % 2 == 0, 1.0, -1.0)
+    c = xy.mean(axis=0)
+    sc = float(np.max(np.abs(xy - c))) or 1.0
+    u, v = (xy[:, 0] - c[0]) / sc, (xy[:, 1] - c[1]) / sc
+    cols = [u ** a * v ** b for a in range(degree + 1) for b in range(degree + 1 - a)]
+    X = np.column_stack(cols + [d, d * xy[:, 0]])
+    if len(z) <= X.shape[1] + 2:
+        raise ValueError(f"the {emap.direction} map has {len(z)} usable points, too few for a degree-{degree} bed "
+                         f"and the direction term ({X.shape[1]} coefficients); give a lower degree")
+    coef, *_ = np.linalg.lstsq(X, z, rcond=None)
+    rest = z - X @ coef
+    s2 = float(rest @ rest) / (len(z) - X.shape[1])
+    cov = s2 * np.linalg.pinv(X.T @ X)
+    term = np.zeros(len(emap.deviation))
+    term[use] = d * (coef[-2] + coef[-1] * xy[:, 0])
+    direction = np.zeros(len(emap.deviation), dtype=np.int64)
+    direction[use] = d.astype(np.int64)
+    return {"offset_mm": float(coef[-2]), "slope_mm_per_m": float(coef[-1] * 1000.0),
+            "offset_se_mm": float(np.sqrt(cov[-2, -2])), "slope_se_mm_per_m": float(np.sqrt(cov[-1, -1]) * 1000.0),
+            "direction": direction, "term_mm": term, "rms_mm": float(np.sqrt(np.mean(term[use] ** 2))),
+            "residual_rms_mm": float(np.sqrt(np.mean(rest ** 2)))}
+
+
+def scheme_floor(emap: ErrorMap, schemes, sigma: float, *, term=None, draws: int = 8,
+                 seed: int | np.random.Generator = 0, metric: str = "mean_abs") -> pd.DataFrame:
+    """Each scheme's own floor on the headline protocol: its score on readings of nothing but the probe.
+
+    The map's usable nodes are given synthetic readings, the probe's noise
+    N(0, sigma^2) (plus ``term``, e.g. :func:`direction_term`'s ``term_mm``), and
+    every scheme is fitted and scored on them exactly as on the map
+    (:func:`pkmcal.studies.evaluate.held_out_grid`: the same split, the same
+    points). A bed that a scheme reproduces exactly adds nothing to this, so it
+    is the floor that scheme can reach on this map: the held-out readings' own
+    noise, the training readings' noise carried into the prediction, and the
+    direction term where the scored rows were probed the other way.
+
+    Parameters
+    ----------
+    emap : ErrorMap
+        On a lattice; its readings are not used, only its points and which are usable.
+    schemes : sequence of str
+    sigma : float
+        Probe noise [mm] (e.g. :func:`noise_floor`'s ``sigma_mm`` of the machine).
+    term : (N,) array_like, optional
+        A systematic part of the readings [mm] (0 where not usable).
+    draws : int
+        Noise draws averaged (seeded).
+    seed : int or numpy.random.Generator
+
+    Returns
+    -------
+    DataFrame
+        One row per scheme: ``scheme``, ``floor_{metric}_mm`` (mean over the
+        draws of the pooled held-out metric) and ``floor_sd_mm`` (its spread
+        over the draws).
+    """
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"sigma must be a noise standard deviation >= 0 [mm], got {sigma!r}")
+    if isinstance(draws, bool) or int(draws) != draws or draws < 1:
+        raise ValueError(f"draws must be a whole number >= 1, got {draws!r}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    use = np.asarray(emap.usable, bool)
+    base = np.zeros(len(emap.deviation)) if term is None else np.asarray(term, dtype=float)
+    if base.shape != (len(emap.deviation),):
+        raise ValueError(f"term must hold one value per point of the map, {len(emap.deviation)}, got {base.shape}")
+    scores = []
+    for _ in range(int(draws)):
+        dev = np.where(use, base + rng.normal(0.0, sigma, len(base)), np.nan)
+        synth = ErrorMap(emap.direction, emap.points, dev, emap.spread, emap.count, emap.rejected, emap.flags,
+                         dict(emap.meta), emap.physical)
+        scores.append(pooled(held_out_grid(synth, schemes)).set_index("scheme")[metric].astype(float))
+    table = pd.concat(scores, axis=1)
+    return pd.DataFrame({"scheme": table.index, f"floor_{metric}_mm": table.mean(axis=1).to_numpy(),
+                         "floor_sd_mm": table.std(axis=1, ddof=1).fillna(0.0).to_numpy()})
