@@ -78,7 +78,7 @@ from pkmcal.fitting.registry import scheme_kwargs, schemes_of_kind
 __all__ = ["COLUMNS", "METRICS", "EVALUATIONS", "HEADLINE", "EVALUATION_MEANING", "error_metrics", "scheme_kwargs",
            "resolve_scheme", "make_scheme", "fit_timed", "kfold_splits", "map_lattice", "lattice_centre",
            "coarse_mask", "held_out_split", "points_hash", "kfold", "held_out_grid", "leave_one_out", "evaluate_map",
-           "pooled", "rim_rows", "best_schemes"]
+           "training_cv_choice", "pooled", "rim_rows", "best_schemes"]
 
 METRICS = ("mean_abs", "rms", "max_abs", "p95")
 """Error metrics [mm] of every row: mean absolute, root mean square, maximum absolute, 95th percentile
@@ -578,6 +578,43 @@ def evaluate_map(emap: ErrorMap, schemes, evaluation: str = HEADLINE, *, k: int 
     if evaluation == "loo":
         return leave_one_out(emap, schemes, **kwargs)
     raise ValueError(f"unknown evaluation {evaluation!r}; choose one of {', '.join(EVALUATIONS)}")
+
+
+def training_cv_choice(emap: ErrorMap, schemes, *, k: int = 5, seed: int | np.random.Generator = 0,
+                       coarse_spacing: float | None = None, metric: str = "mean_abs") -> dict:
+    """The scheme a user would pick from the fitted points alone: k-fold on the headline's training points.
+
+    Only the points the headline protocol fits (:func:`held_out_split`'s
+    ``train``) take part; the held-out points are never seen, so the choice can
+    be scored on them fairly beside every fixed scheme. The k-fold scores the
+    fill of missing nodes among the training points (:data:`EVALUATION_MEANING`),
+    which is the only question the fitted points can answer about themselves.
+
+    Parameters
+    ----------
+    emap : ErrorMap
+    schemes : sequence of str
+        The candidates.
+    k, seed :
+        As :func:`kfold` (on the training points).
+    coarse_spacing : float, optional
+        As :func:`held_out_split`.
+    metric : str
+        One of :data:`METRICS`.
+
+    Returns
+    -------
+    dict
+        ``scheme`` (the choice; None if no candidate could be scored), ``scores``
+        ({scheme: pooled k-fold metric [mm]}, NaN where it failed), ``n_train``.
+    """
+    split = held_out_split(emap, coarse_spacing)
+    rest = np.setdiff1d(np.arange(len(emap.deviation)), split["train"])
+    frame = pooled(kfold(emap.exclude(rest), schemes, k=k, seed=seed))
+    scores = {r.scheme: float(getattr(r, metric)) for r in frame.itertuples()}
+    finite = {s: v for s, v in scores.items() if np.isfinite(v)}
+    return {"scheme": min(finite, key=finite.get) if finite else None, "scores": scores,
+            "n_train": int(split["train"].size)}
 
 
 # --------------------------------------------------------------------------- summaries
