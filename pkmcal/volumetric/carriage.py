@@ -62,7 +62,7 @@ _ITER_MAX = 50
 _PAIR_PRIOR = 0.05      # [mm] prior size of a rod pair's length difference (matched rod sets: 0.01-0.05 mm)
 _MIN_SEPARATION = 0.2   # pulley harmonics the planes separate less than this are not fitted
 _CHUNK = 1 << 15        # points per block of the compensation (arrays that stay in cache)
-SMOOTHING_CANDIDATES = (0.01, 0.03, 0.1)
+SMOOTHING_CANDIDATES = (0.01, 0.03, 0.1, 0.3)
 """The ``smoothing`` values [mm] ``fit_carriage(smoothing="cv")`` chooses among by leaving each plane out."""
 _PLANE_TERMS = ("z offset", "z slope x", "z slope y", "x shift", "y shift", "rotation")
 
@@ -838,7 +838,7 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
         ``"cv"`` (three planes or more): chosen among :data:`SMOOTHING_CANDIDATES` by leaving each
         plane out in turn, fitting the others and scoring the plane left out (its residuals, less its
         own set-up terms, over the noise of each direction); the scores are in ``fit.smoothing_cv``.
-        It costs a fit per plane and candidate (some 3 s for three planes).
+        It costs a fit per plane and candidate (13 fits, some 2-4 s for three 513-point planes).
     frame_scale : float
         Prior size of the common field [mm]. What is the same on every plane at a grid point can be
         the towers' or the frame's; the towers take it where it costs their smoothness little (an

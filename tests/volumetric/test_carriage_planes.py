@@ -107,7 +107,7 @@ def test_smoothing_chosen_by_leaving_planes_out():
         planes.append(PlaneMaps(h, **maps))
     comp = fit_carriage(planes, world.spec.nominal, smoothing="cv", knot_spacing=60.0)
     cv = comp.fit.smoothing_cv
-    assert [r["smoothing"] for r in cv] == [0.01, 0.03, 0.1]
+    assert [r["smoothing"] for r in cv] == [0.01, 0.03, 0.1, 0.3]
     assert all(len(r["per_plane"]) == 3 and r["score"] > 0 for r in cv)
     best = min(cv, key=lambda r: r["score"])["smoothing"]
     assert comp.meta["fit"]["smoothing_cv"] == cv
