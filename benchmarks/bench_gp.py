@@ -18,6 +18,17 @@ known there, only a new reading of it, so the coverage is against the reading:
 fitted sub-grid (on a fitted row, or on a row the fit never saw), since a printer probes row by row and a row the fit
 never saw can be noisier than the ones it saw (no fit on those can know).
 
+The probe-row noise term (``row_noise="auto"``: white noise, or a term per
+probe row, or per row and column, chosen by the restricted likelihood of the
+fitted points, less one per extra variance): ``real_maps_row_noise`` on the real
+maps (the mesh's rows are lines of constant y), ``simulated_row_noise`` on the
+simulated machines' 10 mm grids (white noise by construction: the likelihood
+should keep "none"). ``real_maps_direction_removed`` is a diagnostic, not a
+score: every reading less the map's probing-direction term
+(:func:`pkmcal.studies.realmaps.direction_term`, estimated from the whole map,
+both directions), then the same fit and coverage; it shows what the error bars
+miss on the rows probed the other way from the fitted ones.
+
 Per case: the held-out mean absolute error of gp, rbf and cubic [mm], the gp's
 coverage, its kernel and hyper-parameters. Then the medians over the cases, and
 the time of one gp fit on the 5 mm grid (2053 points, paper_like z), of the
@@ -41,7 +52,7 @@ from scipy.spatial import Delaunay  # noqa: E402
 from pkmcal.fitting import make_fitter  # noqa: E402
 from pkmcal.sim import OracleCompensation, SimWorld  # noqa: E402
 from pkmcal.studies.evaluate import held_out_split, map_lattice  # noqa: E402
-from pkmcal.studies.realmaps import list_real_maps, load_real_map  # noqa: E402
+from pkmcal.studies.realmaps import direction_term, list_real_maps, load_real_map  # noqa: E402
 from pkmcal.studies.truth import VISION_SIGMA  # noqa: E402
 from pkmcal.workspace import PAPER_RADIUS, CircularGrid  # noqa: E402
 
@@ -50,8 +61,9 @@ OTHERS = ("rbf", "cubic")
 REPEATS = 3
 
 
-def _case(train_xy, train_v, test_xy, test_truth, include_noise: bool, groups=None) -> dict:
-    gp = make_fitter("gp").fit(train_xy, train_v)
+def _case(train_xy, train_v, test_xy, test_truth, include_noise: bool, groups=None, row_noise="none",
+          others=True) -> dict:
+    gp = make_fitter("gp", row_noise=row_noise).fit(train_xy, train_v)
     pred = gp.predict(test_xy)
     err = pred - test_truth
     sigma = gp.predict_std(test_xy, include_noise=include_noise)
@@ -62,16 +74,17 @@ def _case(train_xy, train_v, test_xy, test_truth, include_noise: bool, groups=No
     row = {"n_train": int(len(train_xy)), "n_test": int(len(test_xy)),
            "gp_mae": float(np.mean(np.abs(err))),
            **{f"{o}_mae": float(np.mean(np.abs(make_fitter(o).fit(train_xy, train_v).predict(test_xy) - test_truth)))
-              for o in OTHERS},
+              for o in (OTHERS if others else ())},
            "coverage_2sigma": float(np.mean(np.abs(err) < 2.0 * sigma)),
            "coverage_1sigma": float(np.mean(np.abs(err) < sigma)),
            "kernel": gp.kernel_, "mean_degree": gp.mean_degree_,
-           "length_scale_mm": gp.length_scale_, "signal_std_mm": gp.signal_std_, "noise_std_mm": gp.noise_std_}
+           "length_scale_mm": gp.length_scale_, "signal_std_mm": gp.signal_std_, "noise_std_mm": gp.noise_std_,
+           "row_noise": gp.row_noise_, "row_std_mm": gp.row_std_, "column_std_mm": gp.column_std_}
     row = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
     return {**row, "by_lattice_parity": by_group} if groups else row
 
 
-def simulated() -> dict:
+def simulated(row_noise="none") -> dict:
     rng = np.random.default_rng(0)
     grid, fine = CircularGrid(PAPER_RADIUS, 10.0), CircularGrid(PAPER_RADIUS, 5.0)
     xy, fxy = grid.points[:, :2], fine.points[:, :2]
@@ -86,17 +99,20 @@ def simulated() -> dict:
         for k, d in enumerate("xyz"):
             sigma = rep if d == "z" else float(np.hypot(rep, VISION_SIGMA))
             meas = truth[:, k] + rng.normal(0.0, sigma, grid.size)
-            out[f"{name}/{d}"] = {**_case(xy, meas, fxy[test], truth_fine[test, k], include_noise=False),
+            out[f"{name}/{d}"] = {**_case(xy, meas, fxy[test], truth_fine[test, k], include_noise=False,
+                                          row_noise=row_noise, others=row_noise == "none"),
                                   "reading_noise_mm": round(sigma, 6)}
     return out
 
 
-def real() -> dict:
+def real(row_noise="none", direction_removed=False) -> dict:
     out = {}
     for name in list_real_maps():
         emap = load_real_map(name)
         split = held_out_split(emap)
         xy, v = emap.points[:, :2], emap.deviation
+        if direction_removed:
+            v = v - direction_term(emap)["term_mm"]
         tr, te = split["train"], split["test"]
         # Where a held-out node lies relative to the fitted sub-grid (every other node; i along x, j along y,
         # a row is one j): a firmware probes row by row, so a row the fit never saw may be noisier than the
@@ -105,7 +121,7 @@ def real() -> dict:
         off = (ij[te] - ij[tr[0]]) % 2 == 1
         groups = {"fitted_row": off[:, 0] & ~off[:, 1], "unfitted_row_fitted_column": ~off[:, 0] & off[:, 1],
                   "unfitted_row_and_column": off[:, 0] & off[:, 1]}
-        out[name] = _case(xy[tr], v[tr], xy[te], v[te], include_noise=True, groups=groups)
+        out[name] = _case(xy[tr], v[tr], xy[te], v[te], include_noise=True, groups=groups, row_noise=row_noise)
     return out
 
 
@@ -137,7 +153,7 @@ def timing() -> dict:
 def _summary(cases: dict) -> dict:
     rows = list(cases.values())
     med = {f"median_{k}": round(statistics.median(r[k] for r in rows), 6)
-           for k in ("gp_mae", *(f"{o}_mae" for o in OTHERS), "coverage_2sigma")}
+           for k in ("gp_mae", *(f"{o}_mae" for o in OTHERS), "coverage_2sigma") if k in rows[0]}
     groups = {}
     for r in rows:
         for g, v in r.get("by_lattice_parity", {}).items():
@@ -147,19 +163,33 @@ def _summary(cases: dict) -> dict:
         med["pooled_coverage_2sigma_by_lattice_parity"] = {g: round(c / n, 4) for g, (n, c) in groups.items()}
     return {**med, "pooled_coverage_2sigma": round(sum(r["coverage_2sigma"] * r["n_test"] for r in rows)
                                                    / sum(r["n_test"] for r in rows), 4),
-            "gp_best_of_3": sum(r["gp_mae"] <= min(r[f"{o}_mae"] for o in OTHERS) for r in rows),
+            **({"gp_best_of_3": sum(r["gp_mae"] <= min(r[f"{o}_mae"] for o in OTHERS) for r in rows)}
+               if f"{OTHERS[0]}_mae" in rows[0] else {}),
             "cases": len(rows), "kernels": {k: sum(r["kernel"] == k for r in rows)
-                                            for k in sorted({r["kernel"] for r in rows})}}
+                                            for k in sorted({r["kernel"] for r in rows})},
+            "row_noise": {k: sum(r["row_noise"] == k for r in rows) for k in sorted({r["row_noise"] for r in rows})}}
 
 
 def main():
     sim, maps = simulated(), real()
+    sim_rows, maps_rows = simulated("auto"), real("auto")
+    maps_dir = real("auto", direction_removed=True)
     s_sim, s_real = _summary(sim), _summary(maps)
+    s_real_rows = _summary(maps_rows)
     ok = all(0.9 <= s["pooled_coverage_2sigma"] <= 0.99 for s in (s_sim, s_real))
+    ok_rows = all(0.9 <= s["pooled_coverage_2sigma"] <= 0.99 for s in (_summary(sim_rows), s_real_rows))
     print(json.dumps({"benchmark": "gp", "simulated": {"summary": s_sim, "cases": sim},
-                      "real_maps": {"summary": s_real, "cases": maps}, "timing": timing(),
+                      "real_maps": {"summary": s_real, "cases": maps},
+                      "simulated_row_noise": {"row_noise": "auto", "summary": _summary(sim_rows), "cases": sim_rows},
+                      "real_maps_row_noise": {"row_noise": "auto", "summary": s_real_rows, "cases": maps_rows},
+                      "real_maps_direction_removed": {
+                          "note": "diagnostic, not a score: readings less the probing-direction term estimated from "
+                                  "the whole map (both directions; pkmcal.studies.realmaps.direction_term), then "
+                                  "the same fit (row_noise='auto') and coverage", "summary": _summary(maps_dir),
+                          "cases": maps_dir},
+                      "timing": timing(),
                       "target": "pooled 2-sigma coverage within 0.90-0.99 on the simulated machines and on the real maps",
-                      "pass": ok}))
+                      "pass": ok, "pass_row_noise": ok_rows}))
 
 
 if __name__ == "__main__":
