@@ -316,8 +316,8 @@ _LINE_START = (0.03, 0.3, 3.0)
 def probe_lines(points: np.ndarray, lines=None) -> tuple[np.ndarray, dict]:
     """The probe row and column of each point of a lattice: its line indices, and the lines' layout.
 
-    A firmware probes a bed mesh line by line (Klipper and RepRapFirmware along
-    x, one row of constant y after the other), so a reading shares what drifts
+    A firmware probes a bed mesh line by line (Klipper along x, one row of
+    constant y after the other), so a reading shares what drifts
     between lines with the other readings of its row. This says which row and
     column each point is on.
 

@@ -22,8 +22,8 @@ The bundled set holds 8 maps; the issue's authors compared 47 to 59 maps that
 are not in the repository.
 
 That floor is a bare one: the held-out point's own noise. A prediction from
-noisy training points carries their noise too, and a firmware probes a mesh
-row by row along x in alternate directions (a serpentine), so whatever the
+noisy training points carries their noise too, and Klipper probes a mesh
+row by row along x in alternate directions (a zig-zag), so whatever the
 probe reads differently when it travels the other way flips sign from one row
 to the next. The headline protocol fits every second row, all probed in one
 direction, and scores the rows between them, probed in the other: that part
@@ -245,8 +245,9 @@ DIRECTION_SURFACE_DEGREE = 4
 def direction_term(emap: ErrorMap, degree: int = DIRECTION_SURFACE_DEGREE) -> dict:
     """The part of a mesh's readings that flips sign with the probing direction of its row.
 
-    Klipper and RepRapFirmware probe a mesh row by row (rows of constant y),
-    each row along x in the direction opposite to the last. A reading that
+    Klipper probes a mesh row by row (rows of constant y) in a zig-zag, each
+    row along x in the direction opposite to the last (the bundled maps are all
+    Klipper's; a firmware that probes otherwise needs its own d_j). A reading that
     depends on the travel direction (a probe that triggers late, an effector
     that tilts with the move) then differs by ``d_j (a + b x)`` between rows,
     ``d_j = +1, -1, +1, ...`` alternating with the row index j. It is fitted
