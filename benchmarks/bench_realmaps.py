@@ -33,8 +33,11 @@ scored on the headline's held-out points beside the fixed schemes: ``cv_choice``
 Target (issue 15): the best scheme's median at least 20 % below both firmware
 schemes (mesh_rrf, mesh_klipper: what RepRapFirmware and Klipper do with the
 same probe points), or, the floor measured, the best scheme within 1.1 x the floor
-(``pass_floor``: the bare floor; ``pass_honest_floor``: the honest one;
-``pass``: the reduction or the honest floor).
+(``pass_floor``: the bare floor's median ratio over the maps; ``pass_honest_floor``:
+the honest floor, the best scheme's median ratio within 1.1 on every machine;
+``pass``: the reduction or the honest floor). ``reduction_at_floor_vs_firmware``:
+what a scheme at the lowest floor of the map would gain over each firmware
+scheme there, the most any scheme could.
 
 Baselines in the same process: the firmware schemes (accuracy); leave-one-out
 on the maps of at most 121 points (the fill of a missing node, the old
@@ -125,7 +128,7 @@ def main():
     per = np.array(list(walls.values()))
     ok_reduction = len(reduction) == len(FIRMWARE) and all(r >= 0.2 for r in reduction.values())
     ok_floor = bool(np.isfinite(best_ratio) and best_ratio <= 1.1)
-    ok_honest = bool(honest["best_ratio"] is not None and honest["best_ratio"] <= 1.1)
+    ok_honest = bool(honest["every_machine_within_target"])
     print(json.dumps({
         "benchmark": "realmaps", "protocol": "held-out: centred sub-grid of twice the spacing fitted, the other "
         "measured points inside its hull scored, the same points for every scheme; rim apart",
@@ -184,23 +187,42 @@ def _honest_floor(maps, schemes, floor, head) -> dict:
                          floor_mm={s: _r(v) for s, v in full["floor_mean_abs_mm"].items()},
                          ratio={s: _r(score.loc[name, s] / full.loc[s, "floor_mean_abs_mm"], 3)
                                 for s in schemes if np.isfinite(score.loc[name, s])})
-            rows += [{"source": name, "machine": entry["machine"], "scheme": s, "ratio": r}
-                     for s, r in entry["ratio"].items()]
+            # what a scheme at its floor would gain over each firmware scheme on this map
+            lowest = float(full["floor_mean_abs_mm"].min())
+            entry["reduction_at_floor_vs_firmware"] = {f: round(1 - lowest / float(score.loc[name, f]), 3)
+                                                       for f in FIRMWARE if f in score.columns}
+            rows += [{"source": name, "machine": entry["machine"], "scheme": s,
+                      "ratio": float(score.loc[name, s] / full.loc[s, "floor_mean_abs_mm"]),
+                      **{f"at_floor_vs_{f}": entry["reduction_at_floor_vs_firmware"][f]
+                         for f in entry["reduction_at_floor_vs_firmware"]}}
+                     for s in schemes if np.isfinite(score.loc[name, s])]
         per_map[name] = entry
     out = {"definition": "each scheme's mean abs on the same split of synthetic readings: the machine's probe "
                          "noise (sigma of its tightest repeat pair) plus the map's probing-direction term, "
                          f"{FLOOR_DRAWS} draws; ratio = the scheme's held-out mean abs / that floor",
-           "per_map": per_map, "machines": {}, "median_ratio": {}, "best_scheme": None, "best_ratio": None}
+           "per_map": per_map, "machines": {}, "median_ratio": {}, "best_scheme": None, "best_ratio": None,
+           "every_machine_within_target": False}
     if not rows:
         return out
     r = pd.DataFrame(rows)
+    within = []
     for mach, g in r.groupby("machine"):
-        out["machines"][mach] = {"maps": int(g["source"].nunique()),
-                                 "median_ratio": {s: round(float(v), 3) for s, v in
-                                                  g.groupby("scheme")["ratio"].median().sort_values().items()}}
+        m = g.groupby("scheme")["ratio"].median().sort_values()
+        per = g.drop_duplicates("source")
+        out["machines"][mach] = {"maps": int(g["source"].nunique()), "best_scheme": str(m.index[0]),
+                                 "best_ratio": round(float(m.iloc[0]), 3),
+                                 "median_ratio": {s: round(float(v), 3) for s, v in m.items()},
+                                 "median_reduction_at_floor_vs_firmware": {
+                                     f: round(float(per[f"at_floor_vs_{f}"].median()), 3) for f in FIRMWARE
+                                     if f"at_floor_vs_{f}" in per}}
+        within.append(float(m.iloc[0]) <= 1.1)
     med = r.groupby("scheme")["ratio"].median().sort_values()
     out["median_ratio"] = {s: round(float(v), 3) for s, v in med.items()}
-    out["best_scheme"], out["best_ratio"] = str(med.index[0]), round(float(med.iloc[0]), 3)
+    # unrounded: the target is judged on the value, and on every machine (the median over the maps alone leans
+    # to whichever machine has more of them)
+    out["best_scheme"], out["best_ratio"] = str(med.index[0]), round(float(med.iloc[0]), 4)
+    out["best_ratio_unrounded_within_target"] = bool(float(med.iloc[0]) <= 1.1)
+    out["every_machine_within_target"] = bool(within) and all(within)
     return out
 
 
