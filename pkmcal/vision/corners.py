@@ -34,6 +34,7 @@ returning a doubtful answer.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 
@@ -228,34 +229,25 @@ def parse_image_axes(image_axes: str) -> np.ndarray:
     return out
 
 
-def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a float image at (..., 2) positions [px], clamped at the edges.
-
-    Compiled (:func:`_bilinear_kernel`): in numpy the gathers and weights were a dozen
-    calls per use, and the ring tests use it several times per image.
-    """
-    xy = np.asarray(xy, dtype=np.float64)
-    flat = np.ascontiguousarray(xy.reshape(-1, 2))
-    return _bilinear_kernel(np.ascontiguousarray(img), flat).reshape(xy.shape[:-1])
-
-
 @njit(cache=True, nogil=True)
-def _bilinear_kernel(img, xy):
+def _bilerp(img, x, y):
+    """Bilinear sample of ``img`` at (x, y) [px], clamped at the edges (one point).
+
+    The one sampler of the compiled ring tests and cell checks: the gathers and weights cost a
+    dozen numpy calls per use, and the detector samples several hundred points per image.
+    """
     h, w = img.shape
-    out = np.empty(xy.shape[0])
-    for k in range(xy.shape[0]):
-        x = min(max(xy[k, 0], 0.0), w - 1.001)
-        y = min(max(xy[k, 1], 0.0), h - 1.001)
-        x0 = int(x)
-        y0 = int(y)
-        fx = x - x0
-        fy = y - y0
-        a = np.float64(img[y0, x0])
-        b = np.float64(img[y0, x0 + 1])
-        c = np.float64(img[y0 + 1, x0])
-        d = np.float64(img[y0 + 1, x0 + 1])
-        out[k] = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
-    return out
+    x = min(max(x, 0.0), w - 1.001)
+    y = min(max(y, 0.0), h - 1.001)
+    x0 = int(x)
+    y0 = int(y)
+    fx = x - x0
+    fy = y - y0
+    a = np.float64(img[y0, x0])
+    b = np.float64(img[y0, x0 + 1])
+    c = np.float64(img[y0 + 1, x0])
+    d = np.float64(img[y0 + 1, x0 + 1])
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
 
 
 _RING_N = 16
@@ -274,16 +266,50 @@ def _x_junction_score(img: np.ndarray, pts: np.ndarray, radius: float, contrast:
     """
     if len(pts) == 0:
         return np.zeros(0)
-    ring = pts[:, None, :] + radius * _RING[None, :, :]
-    v = _bilinear(img, ring)
-    v = v - v.mean(axis=1, keepdims=True)
-    s = np.sign(v)
-    changes = (s != np.roll(s, 1, axis=1)).sum(axis=1)
-    opp = np.roll(v, _RING_N // 2, axis=1)
-    corr = (v * opp).sum(axis=1) / np.maximum(np.sqrt((v * v).sum(axis=1) * (opp * opp).sum(axis=1)), 1e-9)
-    amp = np.abs(v).mean(axis=1) / max(contrast, 1e-9)
-    score = corr * np.minimum(amp / 0.25, 1.0)
-    return np.where(changes == 4, score, -1.0)
+    # Compiled (:func:`_x_junction_kernel`): in numpy the ring statistics were a dozen calls.
+    pts = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
+    return _x_junction_kernel(np.ascontiguousarray(img), pts, float(radius), float(contrast))
+
+
+@njit(cache=True, nogil=True)
+def _sgn(x):
+    return 1 if x > 0 else (-1 if x < 0 else 0)
+
+
+@njit(cache=True, nogil=True)
+def _x_junction_kernel(img, pts, radius, contrast):
+    m = _RING_N
+    out = np.empty(pts.shape[0])
+    v = np.empty(m)
+    for p in range(pts.shape[0]):
+        mean = 0.0
+        for k in range(m):
+            v[k] = _bilerp(img, pts[p, 0] + radius * _RING[k, 0], pts[p, 1] + radius * _RING[k, 1])
+            mean += v[k]
+        mean /= m
+        changes = 0
+        for k in range(m):
+            v[k] -= mean
+        for k in range(m):
+            if _sgn(v[k]) != _sgn(v[k - 1]):
+                changes += 1
+        if changes != 4:
+            out[p] = -1.0
+            continue
+        num = 0.0
+        vv = 0.0
+        oo = 0.0
+        av = 0.0
+        for k in range(m):
+            o = v[(k + m // 2) % m]
+            num += v[k] * o
+            vv += v[k] * v[k]
+            oo += o * o
+            av += abs(v[k])
+        corr = num / max(np.sqrt(vv * oo), 1e-9)
+        amp = av / m / max(contrast, 1e-9)
+        out[p] = corr * min(amp / 0.25, 1.0)
+    return out
 
 
 def _subpix(gray: np.ndarray, pts: np.ndarray, half_win: int, iters: int = 40) -> np.ndarray:
@@ -295,11 +321,14 @@ def _subpix(gray: np.ndarray, pts: np.ndarray, half_win: int, iters: int = 40) -
     if len(pts) == 0:
         return np.zeros((0, 2))
     h, w = gray.shape
-    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-    edge = np.minimum(np.minimum(pts[:, 0], w - 1 - pts[:, 0]), np.minimum(pts[:, 1], h - 1 - pts[:, 1]))
-    hw_k = np.clip(np.floor(edge - 2).astype(int), 3, int(half_win))
-    out = pts.copy()
+    pts = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
+    hw_k = _subpix_windows(pts, w, h, int(half_win))
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, iters, 0.001)
+    if hw_k.min() == half_win:
+        # the usual case, no corner near the edge: one call
+        c = pts.astype(np.float32).reshape(-1, 1, 2)
+        return cv2.cornerSubPix(gray, c, (int(half_win), int(half_win)), (-1, -1), crit).reshape(-1, 2).astype(np.float64)
+    out = pts.copy()
     for hw in np.unique(hw_k):
         sel = hw_k == hw
         c = np.ascontiguousarray(pts[sel], dtype=np.float32).reshape(-1, 1, 2)
@@ -307,10 +336,22 @@ def _subpix(gray: np.ndarray, pts: np.ndarray, half_win: int, iters: int = 40) -
     return out
 
 
+@njit(cache=True, nogil=True)
+def _subpix_windows(pts, w, h, half_win):
+    """(N,) half window of each point [px]: ``half_win``, or less so as to stay 2 px inside the
+    image (at least 3)."""
+    out = np.empty(pts.shape[0], np.int64)
+    for k in range(pts.shape[0]):
+        edge = min(min(pts[k, 0], w - 1 - pts[k, 0]), min(pts[k, 1], h - 1 - pts[k, 1])) - 2
+        # np.clip(floor(edge), 3, half_win), with NaN and far-off points at 3
+        out[k] = min(int(np.floor(min(edge, 1e9))) if edge >= 3 else 3, half_win)
+    return out
+
+
 def _contrast(gray_small: np.ndarray) -> tuple[float, float]:
     """(dark level, bright level) of an image from its 5th and 95th percentiles [DN]."""
     # Compiled (numba): the detector asks for the levels of a dozen tiles per image.
-    lo, hi = _contrast_kernel(np.asarray(gray_small, dtype=np.uint8))
+    lo, hi = _contrast_kernel(np.ascontiguousarray(gray_small, dtype=np.uint8))
     return float(lo), float(hi)
 
 
@@ -367,34 +408,69 @@ def _two_directions(angles: np.ndarray, weights: np.ndarray | None = None, min_s
     mean, this does not assume the two directions are perpendicular, so a sheared lattice keeps
     its own two directions.
     """
-    a = np.mod(np.asarray(angles, dtype=float), np.pi)
+    a = np.ascontiguousarray(np.asarray(angles, dtype=np.float64).ravel())
     if len(a) < 2:
         return None
-    w = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=float)
+    w = np.ones(len(a)) if weights is None else np.ascontiguousarray(np.asarray(weights, dtype=np.float64).ravel())
+    out = np.empty(2)
+    return out if _two_directions_kernel(a, w, float(min_sep_deg), out) else None
+
+
+_SMOOTH = np.array([1.0, 2.0, 3.0, 2.0, 1.0])
+_PEAK_HALF_WIDTH = float(np.radians(8))
+
+
+@njit(cache=True, nogil=True)
+def _two_directions_kernel(angles, w, min_sep_deg, out):
+    """:func:`_two_directions` into ``out`` (2,) [rad]; False where it returns None."""
+    n = angles.shape[0]
     nb = 90
-    hist = np.bincount(np.minimum((a / np.pi * nb).astype(int), nb - 1), weights=w, minlength=nb)
-    k = np.array([1.0, 2.0, 3.0, 2.0, 1.0])
-    sm = np.convolve(np.concatenate([hist[-2:], hist, hist[:2]]), k, mode="valid")
-    b1 = int(np.argmax(sm))
+    a = np.empty(n)
+    hist = np.zeros(nb)
+    for i in range(n):
+        a[i] = angles[i] % np.pi
+        hist[min(int(a[i] / np.pi * nb), nb - 1)] += w[i]
+    sm = np.empty(nb)
+    for i in range(nb):
+        t = 0.0
+        for j in range(5):
+            t += _SMOOTH[j] * hist[(i + j - 2) % nb]
+        sm[i] = t
+    b1 = 0
+    for i in range(nb):
+        if sm[i] > sm[b1]:
+            b1 = i
     sep = int(np.ceil(min_sep_deg / 2.0))
-    dist = np.abs((np.arange(nb) - b1 + nb // 2) % nb - nb // 2)
-    sm2 = np.where(dist >= sep, sm, -1.0)
-    b2 = int(np.argmax(sm2))
-    if sm2[b2] <= 0.15 * sm[b1]:
-        return None
-    out = []
-    for b in (b1, b2):
+    b2 = -1
+    best = -1.0
+    for i in range(nb):
+        val = sm[i] if abs((i - b1 + nb // 2) % nb - nb // 2) >= sep else -1.0
+        if b2 < 0 or val > best:
+            best = val
+            b2 = i
+    if best <= 0.15 * sm[b1]:
+        return False
+    for r in range(2):
+        b = b1 if r == 0 else b2
         # refine each peak: the circular mean of the angles within 8 degrees of it
         c = (b + 0.5) * np.pi / nb
-        d = np.mod(a - c + np.pi / 2, np.pi) - np.pi / 2
-        m = np.abs(d) < np.radians(8)
-        out.append(c + (np.sum(w[m] * d[m]) / max(np.sum(w[m]), 1e-12) if m.any() else 0.0))
-    return np.array(out)
+        sw = 0.0
+        swd = 0.0
+        hit = False
+        for i in range(n):
+            d = (a[i] - c + np.pi / 2) % np.pi - np.pi / 2
+            if abs(d) < _PEAK_HALF_WIDTH:
+                sw += w[i]
+                swd += w[i] * d
+                hit = True
+        out[r] = c + (swd / max(sw, 1e-12) if hit else 0.0)
+    return True
 
 
 _EDGE_RING_N = 48
 _EDGE_RING_ANGLES = np.arange(_EDGE_RING_N) * (2 * np.pi / _EDGE_RING_N)
 _EDGE_RING = np.stack([np.cos(_EDGE_RING_ANGLES), np.sin(_EDGE_RING_ANGLES)], axis=1)
+_EDGE_RING_STEP = 2 * np.pi / _EDGE_RING_N
 
 
 def _edge_directions(img: np.ndarray, pts: np.ndarray, radius: float) -> np.ndarray | None:
@@ -413,21 +489,111 @@ def _edge_directions(img: np.ndarray, pts: np.ndarray, radius: float) -> np.ndar
     """
     if len(pts) < 3:
         return None
-    ring = pts[:, None, :] + radius * _EDGE_RING[None, :, :]
-    v = _bilinear(img, ring)
-    v = v - v.mean(axis=1, keepdims=True)
-    nxt = np.roll(v, -1, axis=1)
-    cross = (np.sign(v) != np.sign(nxt)) & (np.sign(v) != 0)
-    good = cross.sum(axis=1) == 4
-    if good.sum() < 3:
-        return None
-    r, k = np.nonzero(cross & good[:, None])
-    f = v[r, k] / (v[r, k] - nxt[r, k])
-    ang = (k + f) * (2 * np.pi / _EDGE_RING_N)
-    dirs = _two_directions(ang)
-    if dirs is None:
-        return None
-    return np.stack([np.cos(dirs), np.sin(dirs)], axis=1)
+    out = np.empty((2, 2))
+    pts = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
+    return out if _edge_directions_kernel(np.ascontiguousarray(img), pts, float(radius), out) else None
+
+
+@njit(cache=True, nogil=True)
+def _edge_directions_kernel(img, pts, radius, out):
+    """:func:`_edge_directions` into ``out`` (2, 2); False where it returns None."""
+    m = _EDGE_RING_N
+    n = pts.shape[0]
+    v = np.empty(m)
+    ang = np.empty(4 * n)
+    n_ang = 0
+    n_good = 0
+    for p in range(n):
+        mean = 0.0
+        for k in range(m):
+            v[k] = _bilerp(img, pts[p, 0] + radius * _EDGE_RING[k, 0], pts[p, 1] + radius * _EDGE_RING[k, 1])
+            mean += v[k]
+        mean /= m
+        for k in range(m):
+            v[k] -= mean
+        n_cross = 0
+        for k in range(m):
+            s0 = _sgn(v[k])
+            if s0 != _sgn(v[(k + 1) % m]) and s0 != 0:
+                n_cross += 1
+        if n_cross != 4:
+            continue
+        n_good += 1
+        for k in range(m):
+            nxt = v[(k + 1) % m]
+            s0 = _sgn(v[k])
+            if s0 != _sgn(nxt) and s0 != 0:
+                ang[n_ang] = (k + v[k] / (v[k] - nxt)) * _EDGE_RING_STEP
+                n_ang += 1
+    if n_good < 3:
+        return False
+    dirs = np.empty(2)
+    if not _two_directions_kernel(ang[:n_ang], np.ones(n_ang), 20.0, dirs):
+        return False
+    for r in range(2):
+        out[r, 0] = np.cos(dirs[r])
+        out[r, 1] = np.sin(dirs[r])
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _nn_distances(pts):
+    """(N,) distance of each point of (N, 2) ``pts`` to its nearest other point [px] (inf alone)."""
+    n = pts.shape[0]
+    nn = np.full(n, np.inf)
+    for i in range(n):
+        for j in range(n):
+            if j != i:
+                d = np.hypot(pts[j, 0] - pts[i, 0], pts[j, 1] - pts[i, 1])
+                if d < nn[i]:
+                    nn[i] = d
+    return nn
+
+
+@njit(cache=True, nogil=True)
+def _median_nn_kernel(pts):
+    return np.median(_nn_distances(pts))
+
+
+def _median_spacing(pts: np.ndarray) -> float:
+    """Median nearest-neighbour distance of (N, 2) points [px], N >= 2 (compiled: one call, no N x N arrays)."""
+    return float(_median_nn_kernel(np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))))
+
+
+_COS_10 = float(np.cos(np.radians(10)))
+
+
+@njit(cache=True, nogil=True)
+def _lattice_steps_kernel(pts, directions, steps):
+    """The steps of :func:`_lattice_vectors` along given edge directions into ``steps`` (2, 2) [px];
+    returns the shorter step's length [px], or -1 where fewer than two corners have a neighbour
+    along a direction."""
+    n = pts.shape[0]
+    s = np.median(_nn_distances(pts))
+    lengths = np.empty(n)
+    for a in range(2):
+        d0 = directions[a, 0]
+        d1 = directions[a, 1]
+        n_len = 0
+        for i in range(n):
+            best = np.inf
+            for j in range(n):
+                if j == i:
+                    continue
+                dx = pts[j, 0] - pts[i, 0]
+                dy = pts[j, 1] - pts[i, 1]
+                dist = np.hypot(dx, dy)
+                if abs((dx * d0 + dy * d1) / max(dist, 1e-9)) > _COS_10 and dist < 3.0 * s and dist < best:
+                    best = dist
+            if best < np.inf:
+                lengths[n_len] = best
+                n_len += 1
+        if n_len < 2:
+            return -1.0
+        step = np.median(lengths[:n_len])
+        steps[a, 0] = step * d0
+        steps[a, 1] = step * d1
+    return min(np.hypot(steps[0, 0], steps[0, 1]), np.hypot(steps[1, 0], steps[1, 1]))
 
 
 def _lattice_vectors(pts: np.ndarray, axes: np.ndarray, directions: np.ndarray | None = None):
@@ -438,25 +604,18 @@ def _lattice_vectors(pts: np.ndarray, axes: np.ndarray, directions: np.ndarray |
     between the two and their lengths (sheared and stretched squares). Without, the steps come
     from the neighbour vectors alone, which assumes roughly square squares.
     """
-    d = pts[None, :, :] - pts[:, None, :]
-    dist = np.hypot(d[..., 0], d[..., 1])
-    np.fill_diagonal(dist, np.inf)
-    nn = dist.min(axis=1)
-    s = float(np.median(nn))
     if directions is not None:
-        steps = []
-        for dvec in directions:
-            cosang = (d @ dvec) / np.maximum(dist, 1e-9)
-            along = (np.abs(cosang) > np.cos(np.radians(10))) & (dist < 3.0 * s)
-            length = np.where(along, dist, np.inf).min(axis=1)
-            have = np.isfinite(length)
-            if have.sum() < 2:
-                return None
-            step = float(np.median(length[have]))
-            steps.append(step * dvec)
+        steps = np.empty((2, 2))
+        s = _lattice_steps_kernel(np.ascontiguousarray(pts, dtype=np.float64),
+                                  np.ascontiguousarray(directions, dtype=np.float64), steps)
+        if s < 0:
+            return None
         a, b = steps
-        s = min(np.hypot(*a), np.hypot(*b))
     else:
+        d = pts[None, :, :] - pts[:, None, :]
+        dist = np.hypot(d[..., 0], d[..., 1])
+        np.fill_diagonal(dist, np.inf)
+        s = float(np.median(dist.min(axis=1)))
         mask = (dist > 0.6 * s) & (dist < 1.3 * s)
         vec = d[mask]
         if len(vec) < 2:
@@ -477,21 +636,48 @@ def _lattice_vectors(pts: np.ndarray, axes: np.ndarray, directions: np.ndarray |
             v = np.where((v @ ref)[:, None] < 0, -v, v)
             steps.append(np.median(v, axis=0))
         a, b = steps
-    cands = [a, -a, b, -b]
-    du, dv = axes
-    cu = np.array([c @ du / np.linalg.norm(c) for c in cands])
-    k = int(np.argmax(cu))
-    e_u = cands[k]
-    rival = cu[2:].max() if k < 2 else cu[:2].max()
-    if np.degrees(np.arccos(np.clip(rival, -1, 1)) - np.arccos(np.clip(cu[k], -1, 1))) < 4.0:
+    e = np.empty((2, 2))
+    gap = _orient_steps(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
+                        np.ascontiguousarray(axes, dtype=np.float64), e)
+    if gap < 4.0:
         # Both lattice axes are about 45 degrees from the one image_axes names for +u: which is
         # +u is a guess, and a wrong guess would label every corner wrongly.
         raise DetectionFailure("inconsistent_labels", "both lattice axes are within 4 degrees of being equally "
-                               f"near the image direction image_axes gives for board +u ({du.tolist()}); the "
+                               f"near the image direction image_axes gives for board +u ({axes[0].tolist()}); the "
                                "camera is turned about 45 degrees from image_axes. Turn the camera or fix image_axes")
-    other = (b, -b) if k < 2 else (a, -a)
-    e_v = other[0] if other[0] @ dv >= other[1] @ dv else other[1]
-    return e_u, e_v, s
+    return e[0], e[1], float(s)
+
+
+@njit(cache=True, nogil=True)
+def _orient_steps(a, b, axes, out):
+    """Which of the lattice steps a, b (2,) [px] and their opposites are +u and +v.
+
+    ``axes`` (2, 2): image_axes' rough image directions of +u and +v. Row 0 of ``out`` becomes
+    e_u, the step nearest the +u direction; row 1 e_v, the sign of the other step nearest +v.
+    Returns how much nearer +u the chosen axis is than the other axis [deg].
+    """
+    c = np.empty((4, 2))
+    for q in range(2):
+        c[0, q] = a[q]
+        c[1, q] = -a[q]
+        c[2, q] = b[q]
+        c[3, q] = -b[q]
+    k = 0
+    cu = np.empty(4)
+    for i in range(4):
+        cu[i] = (c[i, 0] * axes[0, 0] + c[i, 1] * axes[0, 1]) / np.hypot(c[i, 0], c[i, 1])
+        if cu[i] > cu[k]:
+            k = i
+    rival = max(cu[2], cu[3]) if k < 2 else max(cu[0], cu[1])
+    gap = np.degrees(np.arccos(min(max(rival, -1.0), 1.0)) - np.arccos(min(max(cu[k], -1.0), 1.0)))
+    o0 = 2 if k < 2 else 0
+    v0 = c[o0, 0] * axes[1, 0] + c[o0, 1] * axes[1, 1]
+    v1 = c[o0 + 1, 0] * axes[1, 0] + c[o0 + 1, 1] * axes[1, 1]
+    kv = o0 if v0 >= v1 else o0 + 1
+    for q in range(2):
+        out[0, q] = c[k, q]
+        out[1, q] = c[kv, q]
+    return gap
 
 
 def _fit_h(labels: np.ndarray, px: np.ndarray) -> np.ndarray | None:
@@ -576,8 +762,10 @@ def _fit_h_kernel(src, dst, H):
         A[2 * k + 1, 6] = -by * ax
         A[2 * k + 1, 7] = -by * ay
         A[2 * k + 1, 8] = -by
-    # full_matrices: with 4 points A is 8 x 9 and the solution is the 9th right singular vector.
-    _, sv, vt = np.linalg.svd(A, full_matrices=True)
+    # With 4 points A is 8 x 9 and the solution is the 9th right singular vector, which only the
+    # full decomposition holds; from 5 points on the thin one has it too (the same vector, to the
+    # bit) without the (2N x 2N) left factor, whose cost grows as N^3 (15 ms for 60 corners).
+    _, sv, vt = np.linalg.svd(A, full_matrices=n < 5)
     if sv[7] < 1e-9 * sv[0]:
         return False
     Hn = vt[8].copy().reshape(3, 3)
@@ -595,11 +783,166 @@ def _fit_h_kernel(src, dst, H):
     return True
 
 
+@njit(cache=True, nogil=True)
+def _h_map(H, x, y):
+    """(x, y) through the homography H: one point, the arithmetic of :func:`_apply_h_kernel`."""
+    w = x * H[2, 0] + y * H[2, 1] + H[2, 2]
+    return (x * H[0, 0] + y * H[0, 1] + H[0, 2]) / w, (x * H[1, 0] + y * H[1, 1] + H[1, 2]) / w
+
+
+@njit(cache=True, nogil=True)
+def _fit_h_subset(lab, pts, sel, H):
+    """:func:`_fit_h` on the rows of ``lab`` (N, 2) int and ``pts`` (N, 2) [px] where ``sel``; into H."""
+    m = 0
+    for k in range(sel.shape[0]):
+        if sel[k]:
+            m += 1
+    if m < 4:
+        return False
+    src = np.empty((m, 2))
+    dst = np.empty((m, 2))
+    q = 0
+    for k in range(sel.shape[0]):
+        if sel[k]:
+            src[q, 0] = lab[k, 0]
+            src[q, 1] = lab[k, 1]
+            dst[q, 0] = pts[k, 0]
+            dst[q, 1] = pts[k, 1]
+            q += 1
+    return _fit_h_kernel(src, dst, H)
+
+
+@njit(cache=True, nogil=True)
+def _round_labels(labf, lab, resid):
+    """Nearest integer labels of ``labf`` (N, 2) into ``lab``, and each row's largest distance to them."""
+    for k in range(labf.shape[0]):
+        r = 0.0
+        for c in range(2):
+            v = np.rint(labf[k, c])
+            lab[k, c] = int(v)
+            r = max(r, abs(labf[k, c] - v))
+        resid[k] = r
+
+
+@njit(cache=True, nogil=True)
+def _label_kernel(pts, e_u, e_v, s, tol, lab, ok, H):
+    """The labelling of :func:`_label_lattice` from the lattice steps e_u, e_v (2,) [px].
+
+    Fills ``lab`` (N, 2) int, ``ok`` (N,) bool (the corners kept) and ``H`` (3, 3, labels -> px);
+    returns 0, or 1 when no homography could be fitted, 2 when fewer than 4 corners agree with it.
+    """
+    n = pts.shape[0]
+    M = np.empty((2, 2))
+    M[0, 0] = e_u[0]
+    M[1, 0] = e_u[1]
+    M[0, 1] = e_v[0]
+    M[1, 1] = e_v[1]
+    Mi = np.linalg.inv(M)
+    cx = np.median(pts[:, 0].copy())
+    cy = np.median(pts[:, 1].copy())
+    i0 = 0
+    best = np.inf
+    for k in range(n):
+        d = np.hypot(pts[k, 0] - cx, pts[k, 1] - cy)
+        if d < best:
+            best = d
+            i0 = k
+    labf = np.empty((n, 2))
+    resid = np.empty(n)
+    for k in range(n):
+        dx = pts[k, 0] - pts[i0, 0]
+        dy = pts[k, 1] - pts[i0, 1]
+        labf[k, 0] = dx * Mi[0, 0] + dy * Mi[0, 1]
+        labf[k, 1] = dx * Mi[1, 0] + dy * Mi[1, 1]
+    _round_labels(labf, lab, resid)
+    n_close = 0
+    for k in range(n):
+        if resid[k] < 0.2:
+            n_close += 1
+    if n_close / n >= 0.9:
+        # Mild perspective: the local lattice steps label the whole view at once.
+        for k in range(n):
+            ok[k] = resid[k] < 0.2
+        radii = np.array([10**6])
+    else:
+        # Grow the labelled set: a homography fitted on the corners next to the
+        # centre extrapolates well over a few squares, and each refit reaches further.
+        for k in range(n):
+            ok[k] = resid[k] < 0.3 and max(abs(lab[k, 0]), abs(lab[k, 1])) <= 1
+        radii = np.array([2, 4, 8, 10**6])
+    have_h = False
+    Hn = np.empty((3, 3))
+    grow_tol = max(tol * 3, 0.08 * s)
+    for radius in radii:
+        if _fit_h_subset(lab, pts, ok, Hn):
+            H[:, :] = Hn
+            have_h = True
+            Hi = np.linalg.inv(H)
+            for k in range(n):
+                labf[k, 0], labf[k, 1] = _h_map(Hi, pts[k, 0], pts[k, 1])
+        else:
+            l0 = lab[i0, 0]
+            l1 = lab[i0, 1]
+            for k in range(n):
+                dx = pts[k, 0] - pts[i0, 0]
+                dy = pts[k, 1] - pts[i0, 1]
+                labf[k, 0] = dx * Mi[0, 0] + dy * Mi[0, 1] + l0
+                labf[k, 1] = dx * Mi[1, 0] + dy * Mi[1, 1] + l1
+        _round_labels(labf, lab, resid)
+        done = True
+        for k in range(n):
+            near = max(abs(lab[k, 0] - lab[i0, 0]), abs(lab[k, 1] - lab[i0, 1])) <= radius
+            done = done and near
+            good = resid[k] < 0.3 and near
+            if good and have_h:
+                x, y = _h_map(H, np.float64(lab[k, 0]), np.float64(lab[k, 1]))
+                good = np.hypot(x - pts[k, 0], y - pts[k, 1]) < grow_tol
+            ok[k] = good
+        if done:
+            break
+    if not have_h:
+        return 1
+    err = np.empty(n)
+    good = np.empty(n, np.bool_)
+    seen = np.empty((n, 2), np.int64)
+    for it in range(3):
+        same = True
+        for k in range(n):
+            x, y = _h_map(H, np.float64(lab[k, 0]), np.float64(lab[k, 1]))
+            err[k] = np.hypot(x - pts[k, 0], y - pts[k, 1])
+            good[k] = ok[k] and err[k] < tol
+            same = same and good[k] == ok[k]
+        if it > 0 and same:
+            break
+        # Two candidates on one label: keep the one that fits best.
+        n_seen = 0
+        for k in np.argsort(err):
+            if good[k]:
+                for q in range(n_seen):
+                    if seen[q, 0] == lab[k, 0] and seen[q, 1] == lab[k, 1]:
+                        good[k] = False
+                        break
+                if good[k]:
+                    seen[n_seen, 0] = lab[k, 0]
+                    seen[n_seen, 1] = lab[k, 1]
+                    n_seen += 1
+        if not _fit_h_subset(lab, pts, good, Hn):
+            break
+        H[:, :] = Hn
+        ok[:] = good
+    n_ok = 0
+    for k in range(n):
+        if ok[k]:
+            n_ok += 1
+    return 2 if n_ok < 4 else 0
+
+
 def _label_lattice(pts: np.ndarray, axes: np.ndarray, reproj_tol: float | None = None,
                    directions: np.ndarray | None = None):
     """Label corner candidates (N, 2) [px] on a lattice; return (keep index, labels, H, spacing).
 
-    ``directions``: the image's two edge directions (see :func:`_lattice_vectors`).
+    ``directions``: the image's two edge directions (see :func:`_lattice_vectors`). The labelling
+    itself is compiled (:func:`_label_kernel`): in numpy its loop was some 60 calls per image.
     """
     n = len(pts)
     if n < 4:
@@ -610,66 +953,17 @@ def _label_lattice(pts: np.ndarray, axes: np.ndarray, reproj_tol: float | None =
         raise DetectionFailure("too_few_corners", f"{n} corner candidates do not form a lattice; "
                                "check the LED image shows the chessboard")
     e_u, e_v, s = lv
-    M = np.column_stack([e_u, e_v])
-    Minv = np.linalg.inv(M)
-    centre = np.median(pts, axis=0)
-    i0 = int(np.argmin(np.hypot(*(pts - centre).T)))
-    labf = (pts - pts[i0]) @ Minv.T
-    lab = np.rint(labf).astype(int)
-    resid = np.abs(labf - lab).max(axis=1)
-    H = None
     tol = reproj_tol if reproj_tol is not None else max(2.0, 0.03 * s)
-    if np.mean(resid < 0.2) >= 0.9:
-        # Mild perspective: the local lattice steps label the whole view at once.
-        ok = resid < 0.2
-        radii = (10**6,)
-    else:
-        # Grow the labelled set: a homography fitted on the corners next to the
-        # centre extrapolates well over a few squares, and each refit reaches further.
-        ok = (resid < 0.3) & (np.abs(lab).max(axis=1) <= 1)
-        radii = (2, 4, 8, 10**6)
-    for radius in radii:
-        Hn = _fit_h(lab[ok], pts[ok])
-        if Hn is not None:
-            H = Hn
-            labf = _apply_h(np.linalg.inv(H), pts)
-        else:
-            labf = (pts - pts[i0]) @ Minv.T + lab[i0]
-        lab = np.rint(labf).astype(int)
-        resid = np.abs(labf - lab).max(axis=1)
-        near = np.abs(lab - lab[i0]).max(axis=1) <= radius
-        new_ok = (resid < 0.3) & near
-        if H is not None:
-            err = np.hypot(*(_apply_h(H, lab) - pts).T)
-            new_ok &= err < max(tol * 3, 0.08 * s)
-        done = near.all()
-        ok = new_ok
-        if done:
-            break
-    if H is None:
+    lab = np.empty((n, 2), dtype=np.int64)
+    ok = np.zeros(n, dtype=bool)
+    H = np.empty((3, 3))
+    status = _label_kernel(np.ascontiguousarray(pts, dtype=np.float64), np.ascontiguousarray(e_u, dtype=np.float64),
+                           np.ascontiguousarray(e_v, dtype=np.float64), float(s), float(tol), lab, ok, H)
+    if status == 1:
         raise DetectionFailure("too_few_corners", f"{int(ok.sum())} corners are consistent with a lattice "
                                "(need 4 not on one line); bring more of the board into view")
-    for it in range(3):
-        err = np.hypot(*(_apply_h(H, lab) - pts).T)
-        good = ok & (err < tol)
-        if it > 0 and np.array_equal(good, ok):
-            break
-        # Two candidates on one label: keep the one that fits best.
-        order = np.argsort(err)
-        seen = set()
-        for k in order:
-            if good[k]:
-                key = (lab[k, 0], lab[k, 1])
-                if key in seen:
-                    good[k] = False
-                seen.add(key)
-        Hn = _fit_h(lab[good], pts[good])
-        if Hn is None:
-            break
-        H = Hn
-        ok = good
     idx = np.flatnonzero(ok)
-    if len(idx) < 4:
+    if status == 2:
         raise DetectionFailure("too_few_corners", f"only {len(idx)} corners agree with one homography "
                                "(need 4); the image may be blurred or the board folded")
     labels = lab[idx]
@@ -679,29 +973,121 @@ def _label_lattice(pts: np.ndarray, axes: np.ndarray, reproj_tol: float | None =
     return idx, labels, H @ T, s
 
 
-def _cell_contrast(f: np.ndarray, H: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """Grey level at the centre of each lattice cell minus the mean at its four corners [DN].
+_CELL_CENTRE = np.array([[0.5, 0.5], [0.35, 0.35], [0.65, 0.35], [0.35, 0.65], [0.65, 0.65]])
+_CELL_CORNERS = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
 
-    ``cells`` (M, 2) are the labels of each cell's lowest corner. The centre is averaged over five
-    points within 0.15 square of it (through ``H``), so an edge or a corner in the wrong place
-    cannot pass for a square. At a true cell the centre is a dark or light square and the corners
-    are X-junctions at mid-grey, so the difference is about half the contrast, with the sign of
-    the square's colour; at a cell of a wrongly labelled (e.g. diagonal) lattice the centre lies
-    on an edge or a corner and the difference is near zero.
+
+@njit(cache=True, nogil=True)
+def _cell_contrast(img, H, ci, cj):
+    """Grey level at the centre of lattice cell (ci, cj) minus the mean at its four corners [DN].
+
+    (ci, cj) is the label of the cell's lowest corner. The centre is averaged over five points
+    within 0.15 square of it (through ``H``), so an edge or a corner in the wrong place cannot
+    pass for a square. At a true cell the centre is a dark or light square and the corners are
+    X-junctions at mid-grey, so the difference is about half the contrast, with the sign of the
+    square's colour; at a cell of a wrongly labelled (e.g. diagonal) lattice the centre lies on an
+    edge or a corner and the difference is near zero.
     """
-    offs = np.array([[0.5, 0.5], [0.35, 0.35], [0.65, 0.35], [0.35, 0.65], [0.65, 0.65]])
-    centre = _bilinear(f, _apply_h(H, (cells[:, None, :] + offs[None]).reshape(-1, 2)).reshape(-1, 5, 2)).mean(axis=1)
-    corners = np.array([[0, 0], [1, 0], [0, 1], [1, 1]])
-    edge = _bilinear(f, _apply_h(H, (cells[:, None, :] + corners[None]).reshape(-1, 2)).reshape(-1, 4, 2)).mean(axis=1)
-    return centre - edge
+    centre = 0.0
+    for q in range(5):
+        x, y = _h_map(H, ci + _CELL_CENTRE[q, 0], cj + _CELL_CENTRE[q, 1])
+        centre += _bilerp(img, x, y)
+    edge = 0.0
+    for q in range(4):
+        x, y = _h_map(H, ci + _CELL_CORNERS[q, 0], cj + _CELL_CORNERS[q, 1])
+        edge += _bilerp(img, x, y)
+    return centre / 5 - edge / 4
 
 
-def _label_table(labels: np.ndarray) -> np.ndarray:
-    """(max i + 1, max j + 1) int array: the index of the corner with each label, -1 where none."""
-    lab = np.asarray(labels, dtype=int)
-    table = np.full(tuple(lab.max(axis=0) + 1), -1, dtype=int)
-    table[lab[:, 0], lab[:, 1]] = np.arange(len(lab))
+@njit(cache=True, nogil=True)
+def _label_table(labels):
+    """(max i + 1, max j + 1) int array: the index of the corner with each label (>= 0), -1 where none."""
+    table = np.full((labels[:, 0].max() + 1, labels[:, 1].max() + 1), -1, np.int64)
+    for k in range(labels.shape[0]):
+        table[labels[k, 0], labels[k, 1]] = k
     return table
+
+
+@njit(cache=True, nogil=True)
+def _label_checks_kernel(img, px, labels, H, directions, has_directions, contrast, out):
+    """The figures :func:`_check_labels` judges, into ``out`` (17,).
+
+    0-4: cells with four corners, cells of the agreeing colour, of the wrong colour, the parity
+    sign, median |centre - corners| [DN]; 5-8: |cos| of the lattice's u axis to the two edge
+    directions, then of its v axis; 9-12 and 13-16, along +u then +v: a step off by more than
+    20 % (1) or not (0), the corner index where the step is worst, that step [px], the
+    homography's [px].
+    """
+    table = _label_table(labels)
+    ni, nj = table.shape
+    devs = np.empty(max((ni - 1) * (nj - 1), 0))
+    pars = np.empty_like(devs)
+    n_cells = 0
+    for i in range(ni - 1):
+        for j in range(nj - 1):
+            if table[i, j] >= 0 and table[i + 1, j] >= 0 and table[i, j + 1] >= 0 and table[i + 1, j + 1] >= 0:
+                devs[n_cells] = _cell_contrast(img, H, np.float64(i), np.float64(j))
+                pars[n_cells] = 1.0 if (i + j) % 2 == 0 else -1.0
+                n_cells += 1
+    votes = 0
+    for c in range(n_cells):
+        if abs(devs[c]) > 0.2 * contrast:
+            votes += _sgn(devs[c] * pars[c])
+    sign = _sgn(votes)
+    n_agree = 0
+    n_wrong = 0
+    for c in range(n_cells):
+        if abs(devs[c]) > 0.2 * contrast:
+            sc = _sgn(devs[c] * pars[c])
+            if sc == sign:
+                n_agree += 1
+            elif sc == -sign:
+                n_wrong += 1
+    out[0] = n_cells
+    out[1] = n_agree
+    out[2] = n_wrong
+    out[3] = sign
+    out[4] = np.median(np.abs(devs[:n_cells])) if n_cells else np.nan
+    n = labels.shape[0]
+    if has_directions and n:
+        c0 = 0.0
+        c1 = 0.0
+        for k in range(n):
+            c0 += labels[k, 0]
+            c1 += labels[k, 1]
+        c0 /= n
+        c1 /= n
+        x0, y0 = _h_map(H, c0, c1)
+        xu, yu = _h_map(H, c0 + 0.5, c1)
+        xv, yv = _h_map(H, c0, c1 + 0.5)
+        ju0, ju1, jv0, jv1 = xu - x0, yu - y0, xv - x0, yv - y0
+        for r in range(2):
+            out[5 + r] = abs(directions[r, 0] * ju0 + directions[r, 1] * ju1) / max(np.hypot(ju0, ju1), 1e-9)
+            out[7 + r] = abs(directions[r, 0] * jv0 + directions[r, 1] * jv1) / max(np.hypot(jv0, jv1), 1e-9)
+    for axis in range(2):
+        base = 9 + 4 * axis
+        bad = False
+        worst = -1.0
+        for i in range(ni - 1 + axis):
+            for j in range(nj - axis):
+                a = table[i, j]
+                b = table[i + 1 - axis, j + axis]
+                if a < 0 or b < 0:
+                    continue
+                meas = np.hypot(px[b, 0] - px[a, 0], px[b, 1] - px[a, 1])
+                xa, ya = _h_map(H, np.float64(labels[a, 0]), np.float64(labels[a, 1]))
+                xb, yb = _h_map(H, np.float64(labels[b, 0]), np.float64(labels[b, 1]))
+                pred = np.hypot(xb - xa, yb - ya)
+                ratio = meas / max(pred, 1e-9)
+                if ratio < 0.8 or ratio > 1.25:
+                    bad = True
+                lr = abs(np.log(ratio))
+                if worst < 0 or lr > worst:
+                    worst = lr
+                    out[base + 1] = a
+                    out[base + 2] = meas
+                    out[base + 3] = pred
+        out[base] = 1.0 if bad else 0.0
 
 
 def _check_labels(f, px, labels, H, directions, contrast, border):
@@ -714,66 +1100,107 @@ def _check_labels(f, px, labels, H, directions, contrast, border):
     3. Square size along both axes: each step between neighbouring corners along +u and along +v
        must be the homography's step to within 20 %.
 
-    Returns the parity sign (+1: cell (0, 0) is light) for the visible-board test.
+    The figures come from one compiled pass (:func:`_label_checks_kernel`). Returns the parity
+    sign (+1: cell (0, 0) is light) for the visible-board test.
     """
-    table = _label_table(labels)
-    present = table >= 0
-    full = present[:-1, :-1] & present[1:, :-1] & present[:-1, 1:] & present[1:, 1:]
-    cells = np.argwhere(full).astype(float)
-    sign = 0
-    if len(cells):
-        dev = _cell_contrast(f, H, cells)
-        par = np.where((cells.sum(axis=1) % 2) == 0, 1.0, -1.0)
-        signed = dev * par
-        strong = np.abs(dev) > 0.2 * contrast
-        votes = np.sign(signed[strong])
-        sign = int(np.sign(votes.sum())) if len(votes) else 0
-        agree = strong & (np.sign(signed) == sign)
-        wrong = strong & (np.sign(signed) == -sign)
-        if sign == 0 or agree.mean() < 0.8 or wrong.sum() > max(1, 0.1 * len(cells)):
-            raise DetectionFailure(
-                "inconsistent_labels",
-                f"the labelled lattice does not fit the board's colours: {int(agree.sum())} of {len(cells)} "
-                f"cells are a dark or light square alternating as a chessboard's do ({int(wrong.sum())} "
-                f"the wrong colour, median |centre - corners| {float(np.median(np.abs(dev))):.0f} DN against a "
-                f"contrast of {contrast:.0f} DN); the corners may be labelled along a diagonal of a sheared "
-                "view. Check the camera's tilt and that the board is flat")
+    labels = np.ascontiguousarray(labels, dtype=np.int64)
+    out = np.zeros(17)
+    dirs = np.zeros((2, 2)) if directions is None else np.ascontiguousarray(directions, dtype=np.float64)
+    _label_checks_kernel(np.ascontiguousarray(f), np.ascontiguousarray(px, dtype=np.float64), labels,
+                         np.ascontiguousarray(H, dtype=np.float64), dirs, directions is not None, float(contrast), out)
+    n_cells, n_agree, n_wrong, sign = int(out[0]), int(out[1]), int(out[2]), int(out[3])
+    if n_cells and (sign == 0 or n_agree / n_cells < 0.8 or n_wrong > max(1, 0.1 * n_cells)):
+        raise DetectionFailure(
+            "inconsistent_labels",
+            f"the labelled lattice does not fit the board's colours: {n_agree} of {n_cells} "
+            f"cells are a dark or light square alternating as a chessboard's do ({n_wrong} "
+            f"the wrong colour, median |centre - corners| {out[4]:.0f} DN against a "
+            f"contrast of {contrast:.0f} DN); the corners may be labelled along a diagonal of a sheared "
+            "view. Check the camera's tilt and that the board is flat")
     if directions is not None and len(labels):
-        c = labels.mean(axis=0)
-        p0 = _apply_h(H, c[None])[0]
-        ju = _apply_h(H, (c + [0.5, 0.0])[None])[0] - p0
-        jv = _apply_h(H, (c + [0.0, 0.5])[None])[0] - p0
-        cu = np.abs(directions @ ju) / max(np.hypot(*ju), 1e-9)
-        cv = np.abs(directions @ jv) / max(np.hypot(*jv), 1e-9)
-        tol = np.cos(np.radians(12.0))
+        cu, cv = out[5:7], out[7:9]
+        tol = math.cos(math.radians(12.0))
         fit = (cu[0] > tol and cv[1] > tol) or (cu[1] > tol and cv[0] > tol)
         if not fit:
-            au = np.degrees(np.arccos(np.clip(cu.max(), -1, 1)))
-            av = np.degrees(np.arccos(np.clip(cv.max(), -1, 1)))
+            au = math.degrees(math.acos(min(max(float(cu.max()), -1.0), 1.0)))
+            av = math.degrees(math.acos(min(max(float(cv.max()), -1.0), 1.0)))
             raise DetectionFailure(
                 "inconsistent_labels",
                 f"the labelled lattice's axes are {au:.0f} and {av:.0f} degrees off the board's edge directions "
                 "in the image (tolerance 12); the corners may be labelled along a diagonal. Check the "
                 "camera's tilt and the image_axes setting")
     for axis in (0, 1):
-        a_idx = table[:-1, :] if axis == 0 else table[:, :-1]
-        b_idx = table[1:, :] if axis == 0 else table[:, 1:]
-        both = (a_idx >= 0) & (b_idx >= 0)
-        if not both.any():
-            continue
-        i0, i1 = a_idx[both], b_idx[both]
-        meas = np.hypot(*(px[i1] - px[i0]).T)
-        pred = np.hypot(*(_apply_h(H, labels[i1]) - _apply_h(H, labels[i0])).T)
-        ratio = meas / np.maximum(pred, 1e-9)
-        bad = (ratio < 0.8) | (ratio > 1.25)
-        if bad.any():
-            k = int(np.argmax(np.abs(np.log(ratio))))
+        base = 9 + 4 * axis
+        if out[base]:
+            k = int(out[base + 1])
             raise DetectionFailure(
                 "inconsistent_labels",
                 f"the squares along +{'uv'[axis]} are not one size: the step from corner "
-                f"{tuple(int(x) for x in labels[i0[k]])} is {meas[k]:.1f} px where the lattice's homography "
-                f"gives {pred[k]:.1f} px; the labels may skip or repeat a row. Check the focus and the lighting")
+                f"{tuple(int(x) for x in labels[k])} is {out[base + 2]:.1f} px where the lattice's homography "
+                f"gives {out[base + 3]:.1f} px; the labels may skip or repeat a row. Check the focus and the lighting")
     return sign
+
+
+@njit(cache=True, nogil=True)
+def _missing_kernel(img, labels, H, border, sign, contrast):
+    """The expected corners no candidate gave, (M, 2) int labels, for :func:`_finish`.
+
+    Lattice points within two squares of the labelled ones, in view (inside ``border`` [px]) and
+    without a corner; with a parity ``sign`` (not 0) only those whose cells in view (at least two
+    of the four) are squares of the board's colours.
+    """
+    h, w = img.shape
+    table = _label_table(labels)
+    ni, nj = table.shape
+    out = np.empty(((ni + 4) * (nj + 4), 2), np.int64)
+    n_out = 0
+    for j in range(-2, nj + 2):
+        for i in range(-2, ni + 2):
+            x, y = _h_map(H, np.float64(i), np.float64(j))
+            if not (x >= border and x <= w - 1 - border and y >= border and y <= h - 1 - border):
+                continue
+            if 0 <= i < ni and 0 <= j < nj and table[i, j] >= 0:
+                continue
+            if sign != 0:
+                n_in = 0
+                on_board = True
+                for c in range(4):
+                    ci = i - 1 + c % 2
+                    cj = j - 1 + c // 2
+                    cx, cy = _h_map(H, ci + 0.5, cj + 0.5)
+                    if not (cx >= 0 and cx <= w - 1 and cy >= 0 and cy <= h - 1):
+                        # cells beyond the image edge say nothing
+                        continue
+                    n_in += 1
+                    par = 1.0 if (ci + cj) % 2 == 0 else -1.0
+                    if not _cell_contrast(img, H, np.float64(ci), np.float64(cj)) * par * sign > 0.2 * contrast:
+                        on_board = False
+                        break
+                if not on_board or n_in < 2:
+                    continue
+            out[n_out, 0] = i
+            out[n_out, 1] = j
+            n_out += 1
+    return out[:n_out].copy()
+
+
+@njit(cache=True, nogil=True)
+def _inside_kernel(pts, x_lo, x_hi, y_lo, y_hi):
+    """(N,) bool: the points of (N, 2) ``pts`` [px] within [x_lo, x_hi] x [y_lo, y_hi]."""
+    out = np.empty(pts.shape[0], np.bool_)
+    for k in range(pts.shape[0]):
+        out[k] = pts[k, 0] >= x_lo and pts[k, 0] <= x_hi and pts[k, 1] >= y_lo and pts[k, 1] <= y_hi
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _reproj_rms_kernel(H, labels, px):
+    """RMS distance [px] between the (N, 2) ``px`` and their (N, 2) int ``labels`` through H."""
+    t = 0.0
+    for k in range(px.shape[0]):
+        x, y = _h_map(H, np.float64(labels[k, 0]), np.float64(labels[k, 1]))
+        t += np.hypot(x - px[k, 0], y - px[k, 1]) ** 2
+    return np.sqrt(t / px.shape[0])
 
 
 def verify_labels(led_image, image_px, labels) -> None:
@@ -810,9 +1237,7 @@ def verify_labels(led_image, image_px, labels) -> None:
                                "(need 4, not on one line)")
     f = gray
     lo, hi = _contrast(np.ascontiguousarray(gray[::4, ::4]) if min(gray.shape) >= 128 else gray)
-    dd = np.hypot(*(px[None] - px[:, None]).transpose(2, 0, 1))
-    np.fill_diagonal(dd, np.inf)
-    directions = _edge_directions(f, px, 0.3 * float(np.median(dd.min(axis=1))))
+    directions = _edge_directions(f, px, 0.3 * _median_spacing(px))
     _check_labels(f, px, lab, H, directions, max(hi - lo, 1.0), 0)
 
 
@@ -837,14 +1262,15 @@ def _finish(gray, pts, axes, border, detector, lines, quality, n_candidates, con
 
     After labelling (on the edge directions of the image, :func:`_edge_directions`) and the
     homography check, :func:`_check_labels` refuses labels the homography cannot vouch for. Then
-    every lattice point in view whose four squares show the board's colours is *expected*; an
-    expected corner that no candidate gave is refined from the homography's prediction and kept
-    if it converges (a corner the coarse search missed: uneven light, the image edge). The
-    quality dict reports ``n_expected`` and ``n_missing`` (expected corners still not found).
+    every lattice point in view whose four squares show the board's colours is *expected*
+    (:func:`_missing_kernel`); an expected corner that no candidate gave is refined from the
+    homography's prediction and kept if it converges (a corner the coarse search missed: uneven
+    light, the image edge). The quality dict reports ``n_expected`` and ``n_missing`` (expected
+    corners still not found).
     """
     h, w = gray.shape
-    inside = ((pts[:, 0] >= border) & (pts[:, 0] <= w - 1 - border)
-              & (pts[:, 1] >= border) & (pts[:, 1] <= h - 1 - border))
+    pts = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
+    inside = _inside_kernel(pts, float(border), w - 1.0 - border, float(border), h - 1.0 - border)
     pts = pts[inside]
     f = gray
     if contrast is None:
@@ -853,59 +1279,36 @@ def _finish(gray, pts, axes, border, detector, lines, quality, n_candidates, con
     contrast = max(float(contrast), 1.0)
     directions = None
     if len(pts) >= 3:
-        dd = np.hypot(*(pts[None] - pts[:, None]).transpose(2, 0, 1))
-        np.fill_diagonal(dd, np.inf)
-        directions = _edge_directions(f, pts, 0.3 * float(np.median(dd.min(axis=1))))
+        directions = _edge_directions(f, pts, 0.3 * _median_spacing(pts))
     idx, labels, H, s = _label_lattice(pts, axes, directions=directions)
     px = pts[idx]
     sign = _check_labels(f, px, labels, H, directions, contrast, border)
     # The visible board: lattice points in view (inside the border) whose cells in view (at least
     # two of the four) are squares of the right colours.
-    lo_l, hi_l = labels.min(axis=0) - 2, labels.max(axis=0) + 2
-    I, J = np.meshgrid(np.arange(lo_l[0], hi_l[0] + 1), np.arange(lo_l[1], hi_l[1] + 1))
-    grid = np.stack([I.ravel(), J.ravel()], axis=1)
-    gp = _apply_h(H, grid)
-    ok_view = ((gp[:, 0] >= border) & (gp[:, 0] <= w - 1 - border) & (gp[:, 1] >= border)
-               & (gp[:, 1] <= h - 1 - border))
-    table = _label_table(labels)
-    gi, gj = grid[:, 0], grid[:, 1]
-    inside_t = (gi >= 0) & (gj >= 0) & (gi < table.shape[0]) & (gj < table.shape[1])
-    known = np.zeros(len(grid), bool)
-    known[inside_t] = table[gi[inside_t], gj[inside_t]] >= 0
-    missing = grid[ok_view & ~known]
+    missing = _missing_kernel(np.ascontiguousarray(gray), labels, H, float(border), sign, contrast)
     n_added = 0
     if len(missing) and sign != 0:
-        around = np.array([[-1, -1], [0, -1], [-1, 0], [0, 0]])
-        cells = (missing[:, None, :] + around[None]).reshape(-1, 2)
-        cells_in = _apply_h(H, cells + 0.5)
-        in_img = ((cells_in >= 0) & (cells_in <= [w - 1, h - 1])).all(axis=1).reshape(-1, 4)
-        dev = _cell_contrast(f, H, cells.astype(float)).reshape(-1, 4)
-        par = np.where((cells.sum(axis=1) % 2) == 0, 1.0, -1.0).reshape(-1, 4)
-        # cells beyond the image edge say nothing; those in view must all be squares of the board
-        on_board = ((~in_img | (dev * par * sign > 0.2 * contrast)).all(axis=1)) & (in_img.sum(axis=1) >= 2)
-        missing = missing[on_board]
-        if len(missing):
-            hw = int(quality.get("subpix_half_window") or np.clip(0.07 * s, 5, 15))
-            ref, acc = _refine_predicted(gray, f, _apply_h(H, missing), hw, contrast, 0.25 * s)
-            err = np.hypot(*(ref - _apply_h(H, missing)).T)
-            acc &= err < max(2.0, 0.08 * s)
-            if acc.any():
-                px = np.concatenate([px, ref[acc]])
-                labels = np.concatenate([labels, missing[acc]])
-                n_added = int(acc.sum())
-                missing = missing[~acc]
-                shift = labels.min(axis=0)
-                labels = labels - shift
-                missing = missing - shift
-                Hn = _fit_h(labels, px)
-                if Hn is not None:
-                    H = Hn
-    err = np.hypot(*(_apply_h(H, labels) - px).T)
+        hw = int(quality.get("subpix_half_window") or min(max(0.07 * s, 5.0), 15.0))
+        pred = _apply_h(H, missing)
+        ref, acc = _refine_predicted(gray, f, pred, hw, contrast, 0.25 * s)
+        err = np.hypot(*(ref - pred).T)
+        acc &= err < max(2.0, 0.08 * s)
+        if acc.any():
+            px = np.concatenate([px, ref[acc]])
+            labels = np.concatenate([labels, missing[acc]])
+            n_added = int(acc.sum())
+            missing = missing[~acc]
+            shift = labels.min(axis=0)
+            labels = labels - shift
+            missing = missing - shift
+            Hn = _fit_h(labels, px)
+            if Hn is not None:
+                H = Hn
     order = np.lexsort((labels[:, 0], labels[:, 1]))
     q = dict(quality)
-    q.update(n_candidates=int(n_candidates), n_border_rejected=int((~inside).sum()),
+    q.update(n_candidates=int(n_candidates), n_border_rejected=int(len(inside) - len(pts)),
              n_rejected=int(n_candidates - len(idx)), spacing_px=float(s),
-             reproj_rms_px=float(np.sqrt(np.mean(err ** 2))), homography_labels_to_px=H,
+             reproj_rms_px=_reproj_rms_kernel(H, labels, px), homography_labels_to_px=H,
              n_expected=int(len(px) + len(missing)), n_missing=int(len(missing)), n_filled=n_added,
              missing_labels=[tuple(int(x) for x in m) for m in missing])
     return Corners(image_px=px[order], labels=labels[order].astype(int), detector=detector, lines=lines,
@@ -937,20 +1340,80 @@ def square_size_estimate(gray: np.ndarray, tiles: int = 3) -> float | None:
     """
     # about 150 px on the short side is enough to integrate the edges of squares 20 px or more
     k = int(max(2, min(8, min(gray.shape) // 150)))
-    sm = np.ascontiguousarray(gray[::k, ::k], dtype=np.float32)
-    g = cv2.magnitude(cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
-    th, tw = sm.shape[0] // tiles, sm.shape[1] // tiles
+    # Compiled (:func:`_square_size_kernel`): the Sobel pair, magnitude and tile statistics in one
+    # pass over the subsampled pixels, where OpenCV and numpy took a dozen calls and copies.
+    s = _square_size_kernel(np.ascontiguousarray(gray, dtype=np.uint8), k, int(tiles))
+    return None if s < 0 else float(s)
+
+
+@njit(cache=True, nogil=True)
+def _square_size_kernel(gray, k, tiles):
+    """:func:`square_size_estimate` on ``gray[::k, ::k]``; -1 where it returns None.
+
+    The gradient is OpenCV's 3 x 3 Sobel pair (BORDER_REFLECT_101) of the subsampled image and
+    its magnitude, as ``cv2.Sobel`` and ``cv2.magnitude`` give them in float32 (exactly: the grey
+    levels and their sums are integers); a row of them at a time, so the compiler vectorises it.
+    The tile sums are float64 (exact for the grey levels and their squares).
+    """
+    hs = (gray.shape[0] + k - 1) // k
+    ws = (gray.shape[1] + k - 1) // k
+    th = hs // tiles
+    tw = ws // tiles
     if th < 4 or tw < 4:
-        return None
-    t = sm[:th * tiles, :tw * tiles].reshape(tiles, th, tiles, tw)
-    gt = g[:th * tiles, :tw * tiles].reshape(tiles, th, tiles, tw)
-    # a chessboard's grey levels have a standard deviation of half its contrast
-    tile_contrast = 2.0 * t.std(axis=(1, 3))
-    mean_grad = gt.mean(axis=(1, 3))
-    keep = (tile_contrast >= 0.5 * tile_contrast.max()) & (tile_contrast >= 8.0)
-    if not keep.any():
-        return None
-    return float((2.0 * tile_contrast[keep] / np.maximum(mean_grad[keep], 1e-9)).min() * k)
+        return -1.0
+    H = th * tiles
+    # the subsampled rows the tiles and their gradient need, as float32
+    sm = np.empty((min(H + 1, hs), ws), np.float32)
+    for y in range(sm.shape[0]):
+        row = gray[y * k]
+        for x in range(ws):
+            sm[y, x] = row[x * k]
+    W = tw * tiles
+    g = np.empty(W, np.float32)
+    sv = np.zeros((tiles, tiles))
+    svv = np.zeros((tiles, tiles))
+    sg = np.zeros((tiles, tiles))
+    two = np.float32(2.0)
+    for y in range(H):
+        a = sm[abs(y - 1)]
+        b = sm[y]
+        c = sm[y + 1 if y + 1 < hs else hs - 2]
+        for x in range(1, min(W, ws - 1)):
+            gx = (a[x + 1] - a[x - 1]) + two * (b[x + 1] - b[x - 1]) + (c[x + 1] - c[x - 1])
+            gy = (c[x - 1] - a[x - 1]) + two * (c[x] - a[x]) + (c[x + 1] - a[x + 1])
+            g[x] = np.sqrt(gx * gx + gy * gy)
+        for x in (0, W - 1):
+            xm = abs(x - 1)
+            xp = x + 1 if x + 1 < ws else ws - 2
+            gx = (a[xp] - a[xm]) + two * (b[xp] - b[xm]) + (c[xp] - c[xm])
+            gy = (c[xm] - a[xm]) + two * (c[x] - a[x]) + (c[xp] - a[xp])
+            g[x] = np.sqrt(gx * gx + gy * gy)
+        ty = y // th
+        for tx in range(tiles):
+            s1 = 0.0
+            s2 = 0.0
+            s3 = 0.0
+            for x in range(tx * tw, (tx + 1) * tw):
+                v = np.float64(b[x])
+                s1 += v
+                s2 += v * v
+                s3 += g[x]
+            sv[ty, tx] += s1
+            svv[ty, tx] += s2
+            sg[ty, tx] += s3
+    n = th * tw
+    best = 0.0
+    contrast = np.empty((tiles, tiles))
+    for ty in range(tiles):
+        for tx in range(tiles):
+            contrast[ty, tx] = 2.0 * np.sqrt(max(n * svv[ty, tx] - sv[ty, tx] * sv[ty, tx], 0) / (n * n))
+            best = max(best, contrast[ty, tx])
+    s = np.inf
+    for ty in range(tiles):
+        for tx in range(tiles):
+            if contrast[ty, tx] >= 0.5 * best and contrast[ty, tx] >= 8.0:
+                s = min(s, 2.0 * contrast[ty, tx] / max(sg[ty, tx] / 8.0 / n, 1e-9))
+    return s * k if s < np.inf else -1.0
 
 
 def _coarse_step(gray: np.ndarray) -> int:
@@ -958,7 +1421,7 @@ def _coarse_step(gray: np.ndarray) -> int:
     s = square_size_estimate(gray)
     if s is None:
         return int(max(2, min(8, round(min(gray.shape) / 90))))
-    return int(np.clip(np.floor(s / 12.0), 2, 8))
+    return int(min(max(math.floor(s / 12.0), 2), 8))
 
 
 def detect_corners_opencv(led_image, *, image_axes: str = "x+y-", border: int = 12,
@@ -1064,27 +1527,13 @@ def _detect_at_scale(gray, step, axes, border, subpix_half_window) -> Corners:
     ixx = cv2.Sobel(f, cv2.CV_32F, 2, 0, ksize=3)
     iyy = cv2.Sobel(f, cv2.CV_32F, 0, 2, ksize=3)
     ixy = cv2.Sobel(f, cv2.CV_32F, 1, 1, ksize=3)
-    resp = (ixy * ixy - ixx * iyy) / (16.0 * contrast * contrast)
-    peak = cv2.dilate(resp, np.ones((5, 5), np.uint8))
-    cand = (resp >= peak) & (resp > 0.004) & (resp > 0.1 * max(float(resp.max()), 1e-12))
-    cand[:1, :] = cand[-1:, :] = False
-    cand[:, :1] = cand[:, -1:] = False
-    ys, xs = np.nonzero(cand)
-    if len(xs) == 0:
+    # The saddle response, its 5 x 5 maxima and their sub-pixel peaks in one compiled pass.
+    cs, rmax = _saddle_kernel(ixx, iyy, ixy, np.float32(16.0 * contrast * contrast))
+    if len(cs) == 0:
         raise DetectionFailure("too_few_corners", "the LED image has contrast but no chessboard X-junction "
-                               f"(saddle response max {float(resp.max()):.4f}); the view must hold at least 4 "
+                               f"(saddle response max {float(rmax):.4f}); the view must hold at least 4 "
                                "corners: raise the camera, or check the board and the focus")
-    # Sub-pixel peak at the coarse scale: a 3-point parabola per axis.
-    r0 = resp[ys, xs]
-    dx = 0.5 * (resp[ys, xs - 1] - resp[ys, xs + 1]) / np.minimum(resp[ys, xs - 1] + resp[ys, xs + 1] - 2 * r0, -1e-12)
-    dy = 0.5 * (resp[ys - 1, xs] - resp[ys + 1, xs]) / np.minimum(resp[ys - 1, xs] + resp[ys + 1, xs] - 2 * r0, -1e-12)
-    cs = np.stack([xs + np.clip(dx, -0.5, 0.5), ys + np.clip(dy, -0.5, 0.5)], axis=1)
-    if len(cs) >= 2:
-        dd = np.hypot(*(cs[None] - cs[:, None]).transpose(2, 0, 1))
-        np.fill_diagonal(dd, np.inf)
-        s_small = float(np.median(dd.min(axis=1)))
-    else:
-        s_small = 12.0
+    s_small = _median_spacing(cs) if len(cs) >= 2 else 12.0
     score = _x_junction_score(f, cs, max(2.0, 0.25 * s_small), contrast)
     cs = cs[score > 0.5]
     n_cand = len(cs)
@@ -1093,25 +1542,83 @@ def _detect_at_scale(gray, step, axes, border, subpix_half_window) -> Corners:
                                "X-junction; check the board is in view, lit and in focus")
     pts = (cs + 0.5) * step - 0.5
     spacing = s_small * step
-    hw = subpix_half_window or int(np.clip(0.07 * spacing, 5, 15))
+    hw = subpix_half_window or int(min(max(0.07 * spacing, 5.0), 15.0))
     pts = _subpix(gray, pts, hw)
     pts = _dedupe(pts, 0.2 * spacing)
     return _finish(gray, pts, axes, border, "opencv", None, {"coarse_step": step, "subpix_half_window": hw},
                    n_cand, contrast)
 
 
+@njit(cache=True, nogil=True)
+def _saddle_kernel(ixx, iyy, ixy, denom):
+    """Saddle candidates of the coarse search: ((K, 2) coarse positions [coarse px], response max).
+
+    The response is ``(ixy^2 - ixx iyy) / denom`` (float32, as numpy computes it from OpenCV's
+    float32 derivatives); a candidate is a maximum of its 5 x 5 neighbourhood in the image (what
+    ``cv2.dilate`` with a 5 x 5 kernel finds) above 0.004 and above a tenth of the largest
+    response, not on the outermost row or column, moved to the vertex of a 3-point parabola per
+    axis (at most half a pixel).
+    """
+    h, w = ixx.shape
+    resp = np.empty((h, w), np.float32)
+    rmax = -np.inf
+    for y in range(h):
+        for x in range(w):
+            r = (ixy[y, x] * ixy[y, x] - ixx[y, x] * iyy[y, x]) / denom
+            resp[y, x] = r
+            rmax = max(rmax, np.float64(r))
+    thr_abs = np.float32(0.004)
+    thr_rel = np.float32(0.1 * max(rmax, 1e-12))
+    half = np.float32(0.5)
+    out = np.empty((max(h * w // 9, 16), 2))
+    n = 0
+    for y in range(1, h - 1):
+        for x in range(1, w - 1):
+            r0 = resp[y, x]
+            if not (r0 > thr_abs and r0 > thr_rel):
+                continue
+            peak = True
+            for yy in range(max(y - 2, 0), min(y + 3, h)):
+                for xx in range(max(x - 2, 0), min(x + 3, w)):
+                    if resp[yy, xx] > r0:
+                        peak = False
+                        break
+                if not peak:
+                    break
+            if not peak:
+                continue
+            if n == out.shape[0]:
+                grown = np.empty((2 * n, 2))
+                grown[:n] = out
+                out = grown
+            dx = half * (resp[y, x - 1] - resp[y, x + 1]) / min(resp[y, x - 1] + resp[y, x + 1] - np.float32(2) * r0,
+                                                                np.float32(-1e-12))
+            dy = half * (resp[y - 1, x] - resp[y + 1, x]) / min(resp[y - 1, x] + resp[y + 1, x] - np.float32(2) * r0,
+                                                                np.float32(-1e-12))
+            out[n, 0] = x + np.float64(min(max(dx, -half), half))
+            out[n, 1] = y + np.float64(min(max(dy, -half), half))
+            n += 1
+    return out[:n].copy(), rmax
+
+
 def _dedupe(pts: np.ndarray, tol: float) -> np.ndarray:
     """Merge points closer than ``tol`` [px] (two candidates that converged to one corner)."""
     if len(pts) < 2:
         return pts
-    d = np.hypot(*(pts[None] - pts[:, None]).transpose(2, 0, 1))
-    keep = np.ones(len(pts), bool)
-    for k in range(len(pts)):
+    return pts[_dedupe_kernel(np.ascontiguousarray(pts, dtype=np.float64), float(tol))]
+
+
+@njit(cache=True, nogil=True)
+def _dedupe_kernel(pts, tol):
+    """(N,) bool: the points kept by :func:`_dedupe`, each before the later ones within ``tol``."""
+    n = pts.shape[0]
+    keep = np.ones(n, np.bool_)
+    for k in range(n):
         if keep[k]:
-            dup = (d[k] < tol) & keep
-            dup[k] = False
-            keep[dup] = False
-    return pts[keep]
+            for j in range(n):
+                if j != k and keep[j] and np.hypot(pts[j, 0] - pts[k, 0], pts[j, 1] - pts[k, 1]) < tol:
+                    keep[j] = False
+    return keep
 
 
 def _seeded(gray, H_img_to_mm, axes, border, half_win, sq, intrinsics) -> Corners | None:
@@ -1137,14 +1644,11 @@ def _seeded(gray, H_img_to_mm, axes, border, half_win, sq, intrinsics) -> Corner
     pred = pred[inside]
     if len(pred) < 4:
         return None
-    dd = np.hypot(*(pred[None] - pred[:, None]).transpose(2, 0, 1))
-    np.fill_diagonal(dd, np.inf)
-    spacing = float(np.median(dd.min(axis=1)))
-    hw = half_win or int(np.clip(0.07 * spacing, 5, 15))
+    spacing = _median_spacing(pred)
+    hw = half_win or int(min(max(0.07 * spacing, 5.0), 15.0))
     ref = _subpix(gray, pred, hw)
     lo_, hi_ = _contrast(gray[::4, ::4])
-    f = gray.astype(np.float32)
-    score = _x_junction_score(f, ref, 0.25 * spacing, max(hi_ - lo_, 1.0))
+    score = _x_junction_score(gray, ref, 0.25 * spacing, max(hi_ - lo_, 1.0))
     good = (np.hypot(*(ref - pred).T) < 0.5 * hw) & (score > 0.5)
     if good.sum() < 4:
         return None
@@ -1375,11 +1879,8 @@ def detect_corners_paper(led_image, *, image_axes: str = "x+y-", border: int = 1
     if len(inter) < 2:
         raise DetectionFailure("too_few_corners", f"{len(inter)} line intersections in view; bring more "
                                "of the board into view")
-    dd = np.hypot(*(inter[None] - inter[:, None]).transpose(2, 0, 1))
-    np.fill_diagonal(dd, np.inf)
-    spacing = float(np.median(dd.min(axis=1)))
-    fblur = blur.astype(np.float32)
-    score = _x_junction_score(fblur, inter, 0.25 * spacing, hi - lo)
+    spacing = _median_spacing(inter)
+    score = _x_junction_score(blur, inter, 0.25 * spacing, hi - lo)
     cand = inter[score > 0.5]
     n_cand = len(cand)
     hw = int(np.clip(0.07 * spacing, 5, 15))
