@@ -83,6 +83,9 @@ class _Coarse:
     sigma: float             # rough spot size [px]
 
 
+_NO_R = np.empty((0, 0))   # R2 for _fit_samples without a reflectance
+
+
 def _coarse_step(shape) -> int:
     return int(max(2, min(8, round(min(shape) / 90))))
 
@@ -95,12 +98,138 @@ def _median(v: np.ndarray) -> float:
 
 
 def _noise_level(gray: np.ndarray) -> float:
-    """Robust pixel noise [DN] from differences of horizontal neighbours on a sparse grid."""
-    a = gray[3::13, 0:-1:5].astype(np.int16)
-    b = gray[3::13, 1::5].astype(np.int16)
-    n = min(a.shape[1], b.shape[1])
-    d = np.abs(a[:, :n] - b[:, :n])
-    return float(np.median(d)) * 1.4826 / np.sqrt(2.0) + 0.3
+    """Robust pixel noise [DN] from differences of horizontal neighbours on a sparse grid.
+
+    The median of |g[i, j + 1] - g[i, j]| over rows 3, 16, 29, ... and columns 0, 5, 10, ...,
+    from a histogram of the differences (compiled: a sort of the 9000 values cost more than
+    finding the spot).
+    """
+    return _noise_median(gray) * 1.4826 / np.sqrt(2.0) + 0.3
+
+
+@njit(cache=True, nogil=True)
+def _noise_median(gray):
+    """The median of :func:`_noise_level`'s differences (as np.median: the mean of the two middle
+    values for an even count; NaN for none)."""
+    h, w = gray.shape
+    hist = np.zeros(256, np.int64)
+    n_cols = min(len(range(0, w - 1, 5)), len(range(1, w, 5)))
+    total = 0
+    for i in range(3, h, 13):
+        for k in range(n_cols):
+            j = 5 * k
+            d = np.int32(gray[i, j + 1]) - np.int32(gray[i, j])
+            hist[abs(d)] += 1
+            total += 1
+    if total == 0:
+        return np.nan
+    lo_rank = (total - 1) // 2
+    hi_rank = total // 2
+    lo = -1
+    hi = -1
+    c = 0
+    for v in range(256):
+        c += hist[v]
+        if lo < 0 and c > lo_rank:
+            lo = v
+        if hi < 0 and c > hi_rank:
+            hi = v
+            break
+    return 0.5 * (lo + hi)
+
+
+@njit(cache=True, nogil=True)
+def _brightest(gray, hist8):
+    """The brightest pixel of the image (the first in row order, as cv2.minMaxLoc) as (value, x, y),
+    and into hist8 the histogram of every 8th pixel of every 8th row (``gray[::8, ::8]``).
+
+    One pass: each row's maximum first (a reduction that vectorises), its position only when
+    it is a new maximum.
+    """
+    h, w = gray.shape
+    best = -1
+    bx = 0
+    by = 0
+    for i in range(h):
+        row = gray[i]
+        m = np.uint8(0)
+        for j in range(w):
+            m = max(m, row[j])
+        if np.int64(m) > best:
+            for j in range(w):
+                if row[j] == m:
+                    bx = j
+                    break
+            best = np.int64(m)
+            by = i
+        if i % 8 == 0:
+            for j in range(0, w, 8):
+                hist8[row[j]] += 1
+    return best, bx, by
+
+
+@njit(cache=True, nogil=True)
+def _block_means(gray, step, small):
+    """small (hs, ws) = the means of gray's step x step blocks, rounded as cv2.resize(INTER_AREA)
+    rounds them for an integer factor (half up for 2, half to even otherwise)."""
+    hs, ws = small.shape
+    area = step * step
+    used = ws * step
+    # Column sums over each band of rows first: a plain add along the row, which vectorises.
+    col = np.zeros(used, np.int32)
+    for bi in range(hs):
+        for j in range(used):
+            col[j] = 0
+        for i in range(bi * step, (bi + 1) * step):
+            row = gray[i]
+            for j in range(used):
+                col[j] += row[j]
+        for jb in range(ws):
+            t = 0
+            for k in range(jb * step, (jb + 1) * step):
+                t += col[k]
+            if step == 2:
+                small[bi, jb] = (t + 2) >> 2
+            else:
+                small[bi, jb] = np.uint8(np.rint(t / area))
+
+
+@njit(cache=True, nogil=True)
+def _component_box(img, thr, sy, sx):
+    """The bounding box (x, y, width, height) [px] of the 8-connected region of pixels above thr
+    that holds (sx, sy), as cv2.connectedComponentsWithStats gives it; the seed must be above thr."""
+    h, w = img.shape
+    seen = np.zeros((h, w), np.bool_)
+    stack = np.empty(h * w, np.int64)
+    stack[0] = sy * w + sx
+    seen[sy, sx] = True
+    top = 1
+    x0 = sx
+    x1 = sx
+    y0 = sy
+    y1 = sy
+    while top > 0:
+        top -= 1
+        k = stack[top]
+        y = k // w
+        x = k - y * w
+        x0 = min(x0, x)
+        x1 = max(x1, x)
+        y0 = min(y0, y)
+        y1 = max(y1, y)
+        for dy in range(-1, 2):
+            yy = y + dy
+            if yy < 0 or yy >= h:
+                continue
+            for dx in range(-1, 2):
+                xx = x + dx
+                if xx < 0 or xx >= w or seen[yy, xx]:
+                    continue
+                if img[yy, xx] > thr:
+                    seen[yy, xx] = True
+                    stack[top] = yy * w + xx
+                    top += 1
+    return x0, y0, x1 - x0 + 1, y1 - y0 + 1
 
 
 def _spot_outside(peak_xy, box, shape, border):
@@ -128,10 +257,12 @@ def _find_spot_fast(gray: np.ndarray, border: int, r: int = 40) -> _Coarse | Non
     window): then :func:`_find_spot` decides.
     """
     h, w = gray.shape
-    _, gmax, _, (gx, gy) = cv2.minMaxLoc(gray)
-    sub = np.ascontiguousarray(gray[::8, ::8])
-    hist = cv2.calcHist([sub], [0], None, [256], [0, 256]).ravel()
-    p99 = float(np.searchsorted(np.cumsum(hist), 0.99 * hist.sum()))
+    hist = np.zeros(256, np.int64)
+    gmax, gx, gy = _brightest(gray, hist)
+    # The 99th percentile of the subsample as np.searchsorted found it on calcHist's float32
+    # counts: the first level whose count reaches 0.99 x the total, in float32.
+    cum = np.cumsum(hist)
+    p99 = float(np.searchsorted(cum.astype(np.float32), np.float32(0.99) * np.float32(cum[-1])))
     if gmax - p99 < 60:
         return None
     x0, x1 = max(gx - r, 0), min(gx + r + 1, w)
@@ -142,9 +273,7 @@ def _find_spot_fast(gray: np.ndarray, border: int, r: int = 40) -> _Coarse | Non
     bg = _median(ring)
     if pmax - bg < 60:
         return None
-    mask = (win > bg + 0.2 * (pmax - bg)).astype(np.uint8)
-    _, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    bx, by, bw, bh, _ = stats[lab[py, px]]
+    bx, by, bw, bh = _component_box(win, bg + 0.2 * (pmax - bg), py, px)
     # A spot reaching the window's edge (inside the image) is bigger than the window.
     if (bx == 0 and x0 > 0) or (by == 0 and y0 > 0) or (bx + bw == x1 - x0 and x1 < w) \
             or (by + bh == y1 - y0 and y1 < h):
@@ -172,7 +301,8 @@ def _find_spot(gray: np.ndarray, border: int) -> _Coarse:
     h, w = gray.shape
     step = _coarse_step(gray.shape)
     ws, hs = w // step, h // step
-    small = cv2.resize(gray[:hs * step, :ws * step], (ws, hs), interpolation=cv2.INTER_AREA)
+    small = np.empty((hs, ws), np.uint8)
+    _block_means(gray, step, small)
     opened = cv2.morphologyEx(small, cv2.MORPH_OPEN, np.ones((7, 7), np.uint8))
     top = cv2.subtract(small, opened)
     _, tmax, _, (sx, sy) = cv2.minMaxLoc(top)
@@ -193,10 +323,7 @@ def _find_spot(gray: np.ndarray, border: int) -> _Coarse:
                                f"{noise:.1f} DN); check that the laser is on, the LEDs off, and the spot "
                                "inside the view")
     # The spot's extent: the connected region of the top-hat above 20 % of its peak.
-    mask = (top > 0.2 * tmax).astype(np.uint8)
-    _, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    comp = lab[sy, sx]
-    bx, by, bw, bh, _ = stats[comp]
+    bx, by, bw, bh = _component_box(top, 0.2 * tmax, sy, sx)
     fx0, fy0 = bx * step, by * step
     fx1, fy1 = (bx + bw) * step - 1, (by + bh) * step - 1
     edge = bx == 0 or by == 0 or bx + bw == ws or by + bh == hs
@@ -308,10 +435,12 @@ def _reflectance_kernel(roi, snap_radius, R):
     """Fill R (h, w) from the uint8 roi and return the blur variance [px^2], or -1 for one colour.
 
     The steps of :func:`_reflectance_roi`: the 5 % and 95 % levels; three rounds of the
-    threshold half-way between the two classes' means; R = roi / the white mean;
+    threshold half-way between the two classes' means (from the histogram: the same integer
+    sums, without a pass over the pixels per round); R = roi / the white mean;
     the blur from the edge band (|grad R| > 3 % of the contrast, central differences as
     np.gradient), sum|grad R| / sum|grad R|^2 = 2 sqrt(pi) sigma / dR; then the pixels
-    whose (2 r + 1)^2 neighbourhood (edge pixels repeated) is all one class take its mean.
+    whose (2 r + 1)^2 neighbourhood (edge pixels repeated) is all one class take its mean
+    (the erosion separable: white counts along the rows, then their columns).
     """
     h, w = roi.shape
     n = h * w
@@ -330,51 +459,50 @@ def _reflectance_kernel(roi, snap_radius, R):
             hi = float(v)
     if hi - lo < 0.1 * max(hi, 1.0):
         return -1.0
-    for i in range(h):
-        for j in range(w):
-            R[i, j] = roi[i, j]
+    # The class means from the histogram (the same sums, grouped by level).
     t = 0.5 * (lo + hi)
     for _ in range(3):
         sw = 0.0
         nw = 0
         sb = 0.0
         nb = 0
-        for i in range(h):
-            for j in range(w):
-                v = R[i, j]
-                if v > t:
-                    sw += v
-                    nw += 1
-                else:
-                    sb += v
-                    nb += 1
+        for v in range(256):
+            if hist[v] == 0:
+                continue
+            if v > t:
+                sw += v * hist[v]
+                nw += hist[v]
+            else:
+                sb += v * hist[v]
+                nb += hist[v]
         if nw == 0 or nb == 0:
             return -1.0
         t = 0.5 * (sw / nw + sb / nb)
     sw = 0.0
     nw = 0
-    for i in range(h):
-        for j in range(w):
-            if R[i, j] > t:
-                sw += R[i, j]
-                nw += 1
+    for v in range(256):
+        if v > t:
+            sw += v * hist[v]
+            nw += hist[v]
     lev_w = sw / nw
-    # The model is affine in R, so any scale will do; the white level makes R about 1 on white.
     white = np.empty((h, w), np.bool_)
     sb = 0.0
     nb = 0
     t /= lev_w
     for i in range(h):
         for j in range(w):
-            R[i, j] /= lev_w
-            white[i, j] = R[i, j] > t
-            if not white[i, j]:
-                sb += R[i, j]
+            rv = roi[i, j] / lev_w
+            R[i, j] = rv
+            wv = rv > t
+            white[i, j] = wv
+            if not wv:
+                sb += rv
                 nb += 1
     dR = 1.0 - sb / nb
     s1 = 0.0
     s2 = 0.0
     nband = 0
+    thr = 0.03 * dR
     for i in range(h):
         for j in range(w):
             if h < 2:
@@ -393,62 +521,67 @@ def _reflectance_kernel(roi, snap_radius, R):
                 gx = R[i, w - 1] - R[i, w - 2]
             else:
                 gx = 0.5 * (R[i, j + 1] - R[i, j - 1])
-            gm = np.hypot(gx, gy)
-            if gm > 0.03 * dR:
-                s1 += gm
-                s2 += gm * gm
-                nband += 1
+            # hypot only near the threshold's circle and beyond (a multiply instead of a libm call).
+            if gx * gx + gy * gy >= 0.999999 * thr * thr:
+                gm = np.hypot(gx, gy)
+                if gm > thr:
+                    s1 += gm
+                    s2 += gm * gm
+                    nband += 1
     blur_var = 0.7
     if nband > 10:
         sig = dR * s1 / (2.0 * np.sqrt(np.pi) * s2)
         blur_var = min(max(sig * sig - 0.25, 0.0), 9.0)
     if snap_radius > 0:
         r = snap_radius
-        # Erosion by a square: rows then columns, the edge pixels repeated (BORDER_REPLICATE).
-        rw = np.empty((h, w), np.bool_)
-        rb = np.empty((h, w), np.bool_)
+        # Erosion by a square, separably, by running counts of white pixels (edge pixels repeated).
+        cw = np.empty((h, w), np.int32)   # white count in the row window
+        cnt_w = np.empty((h, w), np.int32)
         for i in range(h):
             for j in range(w):
-                allw = True
-                allb = True
-                for k in range(max(j - r, 0), min(j + r, w - 1) + 1):
-                    if white[i, k]:
-                        allb = False
-                    else:
-                        allw = False
-                rw[i, j] = allw
-                rb[i, j] = allb
-        wi = np.empty((h, w), np.bool_)
-        bi = np.empty((h, w), np.bool_)
+                k0 = max(j - r, 0)
+                k1 = min(j + r, w - 1)
+                s = 0
+                for k in range(k0, k1 + 1):
+                    s += white[i, k]
+                cw[i, j] = s
+                cnt_w[i, j] = k1 - k0 + 1
         sw = 0.0
         nw = 0
         sb = 0.0
         nb = 0
+        snapw = np.zeros((h, w), np.bool_)
+        snapb = np.zeros((h, w), np.bool_)
         for i in range(h):
+            k0 = max(i - r, 0)
+            k1 = min(i + r, h - 1)
             for j in range(w):
                 aw = True
                 ab = True
-                for k in range(max(i - r, 0), min(i + r, h - 1) + 1):
-                    aw = aw and rw[k, j]
-                    ab = ab and rb[k, j]
-                wi[i, j] = aw
-                bi[i, j] = ab
+                for k in range(k0, k1 + 1):
+                    c_ = cw[k, j]
+                    aw = aw and c_ == cnt_w[k, j]
+                    ab = ab and c_ == 0
+                snapw[i, j] = aw
+                snapb[i, j] = ab
                 if aw:
                     sw += R[i, j]
                     nw += 1
                 if ab:
                     sb += R[i, j]
                     nb += 1
+        mw = sw / nw if nw else 0.0
+        mb = sb / nb if nb else 0.0
         for i in range(h):
             for j in range(w):
-                if wi[i, j]:
-                    R[i, j] = sw / nw
-                elif bi[i, j]:
-                    R[i, j] = sb / nb
+                if snapw[i, j]:
+                    R[i, j] = mw
+                elif snapb[i, j]:
+                    R[i, j] = mb
     return blur_var
 
 
-def _better_start(full, R2, xx, yy, cands, sigma) -> np.ndarray:
+def _better_start(full, R2, x0, y0, cands, sigma) -> np.ndarray:
     """Of candidate spot centres, the one whose Gaussian explains the region best.
 
     One linear least-squares solve per candidate (background, reflectance,
@@ -458,10 +591,10 @@ def _better_start(full, R2, xx, yy, cands, sigma) -> np.ndarray:
     """
     z = full[::2, ::2].ravel()
     R = R2[::2, ::2].ravel()
-    x = xx[::2, ::2].ravel()
-    y = yy[::2, ::2].ravel()
-    x = x.astype(np.float64)
-    y = y.astype(np.float64)
+    h, w = full[::2, ::2].shape
+    # The pixel positions of the subsample, row by row [px].
+    x = np.tile(np.arange(x0, x0 + 2 * w, 2, dtype=np.float64), h)
+    y = np.repeat(np.arange(y0, y0 + 2 * h, 2, dtype=np.float64), w)
     best, best_cost = cands[0], np.inf
     for c in cands:
         cost = _candidate_cost(z, R, x, y, float(c[0]), float(c[1]), float(sigma))
@@ -883,6 +1016,69 @@ def _centroid_kernel(full, bg, R2, normalised, x0, y0, out):
     return True
 
 
+@njit(cache=True, nogil=True)
+def _fit_samples(full, R2, with_r, fy0, fy1, fx0, fx1, oy, ox, sub, x0, y0, saturation, half):
+    """The fit's pixels of :func:`locate_spot_weighted`, in one pass.
+
+    Over the fit region ``full[fy0:fy1, fx0:fx1]`` (indices into the first region, whose
+    corner is pixel (x0, y0)): the saturated pixels (``>= saturation``) and those above
+    ``half``, counted on every pixel; and every ``sub``-th pixel from (fy0 + oy, fx0 + ox)
+    that is below saturation: its position x, y [px], value z [DN] and, ``with_r``, the
+    reflectance R and its gradient (np.gradient's differences on R2: central inside,
+    one-sided at R2's edges). Returns (x, y, z, R, Rx, Ry, n_saturated, n_above_half).
+    """
+    n_sat = 0
+    n_half = 0
+    for i in range(fy0, fy1):
+        for j in range(fx0, fx1):
+            v = full[i, j]
+            if v >= saturation:
+                n_sat += 1
+            if v > half:
+                n_half += 1
+    ni = len(range(fy0 + oy, fy1, sub))
+    nj = len(range(fx0 + ox, fx1, sub))
+    m = ni * nj
+    x = np.empty(m)
+    y = np.empty(m)
+    z = np.empty(m)
+    nr = m if with_r else 0
+    R = np.empty(nr)
+    Rx = np.empty(nr)
+    Ry = np.empty(nr)
+    hh, ww = R2.shape
+    k = 0
+    for i in range(fy0 + oy, fy1, sub):
+        for j in range(fx0 + ox, fx1, sub):
+            v = full[i, j]
+            if not v < saturation:
+                continue
+            x[k] = x0 + j
+            y[k] = y0 + i
+            z[k] = v
+            if with_r:
+                R[k] = R2[i, j]
+                if ww < 2:
+                    Rx[k] = 0.0
+                elif j == 0:
+                    Rx[k] = R2[i, 1] - R2[i, 0]
+                elif j == ww - 1:
+                    Rx[k] = R2[i, ww - 1] - R2[i, ww - 2]
+                else:
+                    Rx[k] = (R2[i, j + 1] - R2[i, j - 1]) / 2.0
+                if hh < 2:
+                    Ry[k] = 0.0
+                elif i == 0:
+                    Ry[k] = R2[1, j] - R2[0, j]
+                elif i == hh - 1:
+                    Ry[k] = R2[hh - 1, j] - R2[hh - 2, j]
+                else:
+                    Ry[k] = (R2[i + 1, j] - R2[i - 1, j]) / 2.0
+            k += 1
+    kr = k if with_r else 0
+    return x[:k], y[:k], z[:k], R[:kr], Rx[:kr], Ry[:kr], n_sat, n_half
+
+
 def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250, border: int = 12,
                          max_fit_px: int = 6000, snap_radius: int = 3, shape=None) -> Spot:
     """Unbiased spot centre: a reflectance-normalised, saturation-aware Gaussian fit.
@@ -974,8 +1170,6 @@ def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250
     # when the spot does not follow the reflectance) and of the same divided by
     # R (right when it does). The fit starts from the one that explains the
     # region better; the normalised one is the fallback.
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-
     def centroid(normalised):
         out = np.empty(3)
         if not _centroid_kernel(full, co.background, R2 if normalised else full, normalised, x0, y0, out):
@@ -986,54 +1180,35 @@ def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250
     c_norm, sig_norm = c_raw, sig_raw
     if R2 is not None:
         c_norm, sig_norm = centroid(True)
-    sig0 = float(np.clip(max(sig_raw, sig_norm), 1.0, co.sigma * 1.5))
+    sig0 = min(max(max(sig_raw, sig_norm), 1.0), co.sigma * 1.5)
     start = c_raw
     if R2 is not None and np.hypot(*(c_norm - c_raw)) > 0.3:
-        start = _better_start(full, R2, xx, yy, (c_raw, c_norm), sig0)
+        start = _better_start(full, R2, x0, y0, (c_raw, c_norm), sig0)
     xc, yc = float(start[0]), float(start[1])
     mid = np.rint(start).astype(int)
     # The fit region: +-3.2 sigma around the start, inside the first region.
     r = int(np.ceil(3.2 * sig0)) + 3
     fx0, fx1 = max(mid[0] - r, x0), min(mid[0] + r + 1, x1)
     fy0, fy1 = max(mid[1] - r, y0), min(mid[1] + r + 1, y1)
-    sl = (slice(fy0 - y0, fy1 - y0), slice(fx0 - x0, fx1 - x0))
     quality["roi"] = (int(fx0), int(fx1), int(fy0), int(fy1))
-    zf = full[sl]
-    n_sat = int(np.count_nonzero(zf >= saturation))
     half = co.background + 0.5 * (co.peak - co.background)
-    area = float(np.count_nonzero(zf > half))
-    sub = max(1, int(np.ceil(np.sqrt(zf.size / max_fit_px))))
+    sub = max(1, int(np.ceil(np.sqrt((fy1 - fy0) * (fx1 - fx0) / max_fit_px))))
     quality["subsample"] = sub
-    # Offset the subsampling grid so that it is centred on the start (symmetric sampling).
-    ox = (mid[0] - fx0) % sub
-    oy = (mid[1] - fy0) % sub
-    sl2 = (slice(sl[0].start + oy, sl[0].stop, sub), slice(sl[1].start + ox, sl[1].stop, sub))
-    z = full[sl2].ravel()
-    x = xx[sl2].ravel().astype(np.float64)
-    y = yy[sl2].ravel().astype(np.float64)
-    R = Rx = Ry = None
-    if R2 is not None:
-        # Central differences on the fit region only (one pixel of R2 around it where available).
-        gy0, gx0 = max(sl[0].start - 1, 0), max(sl[1].start - 1, 0)
-        sub_r = R2[gy0:sl[0].stop + 1, gx0:sl[1].stop + 1]
-        gy2, gx2 = _gradient2d(np.ascontiguousarray(sub_r))
-        sl3 = (slice(sl2[0].start - gy0, sl2[0].stop - gy0, sub), slice(sl2[1].start - gx0, sl2[1].stop - gx0, sub))
-        R = sub_r[sl3].ravel()
-        Rx = gx2[sl3].ravel()
-        Ry = gy2[sl3].ravel()
-    keep = z < saturation
+    # The subsampling grid is offset to be centred on the start (symmetric sampling); the
+    # saturated pixels are left out of the fit.
+    with_r = R2 is not None
+    x, y, z, R, Rx, Ry, n_sat, n_half = _fit_samples(
+        full, R2 if with_r else _NO_R, with_r, int(fy0 - y0), int(fy1 - y0), int(fx0 - x0), int(fx1 - x0),
+        int((mid[1] - fy0) % sub), int((mid[0] - fx0) % sub), sub, int(x0), int(y0), float(saturation), half)
+    area = float(n_half)
+    if not with_r:
+        R = Rx = Ry = None
     starts = [start]
     if callable(shape):
         shape = shape(np.asarray(start, dtype=float))
     res = None
-    if keep.sum() > 30:
-        if keep.all():
-            res = _fit_gauss(x, y, z, R, Rx, Ry, blur_var, starts, sig0, shape=shape)
-        elif R is None:
-            res = _fit_gauss(x[keep], y[keep], z[keep], None, None, None, 0.0, starts, sig0, shape=shape)
-        else:
-            res = _fit_gauss(x[keep], y[keep], z[keep], R[keep], Rx[keep], Ry[keep], blur_var, starts, sig0,
-                             shape=shape)
+    if len(z) > 30:
+        res = _fit_gauss(x, y, z, R, Rx, Ry, blur_var if with_r else 0.0, starts, sig0, shape=shape)
     method = "centroid"
     center = c_norm.copy()
     if res is not None:
@@ -1043,9 +1218,9 @@ def locate_spot_weighted(laser_image, led_image=None, *, saturation: float = 250
         if inside and np.hypot(p[0] - xc, p[1] - yc) < 2.0 * sig0:
             center = p[:2].copy()
             method = "gauss-reflectance" if R is not None else "gauss"
-            cov = np.linalg.inv(np.array([[p[2], p[3]], [p[3], p[4]]]))
-            quality.update(sigma_px=float(np.sqrt(np.sqrt(max(np.linalg.det(cov), 0.0)))), fit_rms=rms,
-                           n_fit_px=int(keep.sum()))
+            # det of the covariance = 1 / det of the inverse covariance, positive (the fit keeps it so).
+            det_inv = p[2] * p[4] - p[3] ** 2
+            quality.update(sigma_px=float((1.0 / det_inv) ** 0.25), fit_rms=rms, n_fit_px=len(z))
             if R is not None:
                 tot = p[7] + p[8]
                 quality["coupling"] = float(p[8] / tot) if abs(tot) > 1e-9 else float("nan")
