@@ -732,6 +732,20 @@ class CarriageCompensation(VolumetricCompensation):
 
 
 # =================================================================== the fit
+def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(a, axis=0, return_inverse=True)`` for a float (N, m) array, by a lexicographic sort of
+    its columns: the same rows in the same order, some ten times faster (``np.unique`` sorts the rows
+    as opaque byte strings), which was a fifth of a fit."""
+    order = np.lexsort(a.T[::-1])
+    s = a[order]
+    new = np.empty(len(a), dtype=bool)
+    new[:1] = True
+    new[1:] = (s[1:] != s[:-1]).any(axis=1)
+    inverse = np.empty(len(a), dtype=np.intp)
+    inverse[order] = np.cumsum(new) - 1
+    return s[new], inverse
+
+
 class _Data:
     """The observations of all planes: per row a command, a direction, an observed physical value."""
 
@@ -754,12 +768,12 @@ class _Data:
         self.plane = np.concatenate(plane)
         # Unique commands (the x, y and z maps of a plane share their grid points).
         key = np.round(self.commands, 6)
-        self.unique, self.index = np.unique(key, axis=0, return_inverse=True)
+        self.unique, self.index = _unique_rows(key)
         self.index = self.index.ravel()
         # Groups: one direction at one x-y grid point, over the planes. The common field is free at
         # each grid point, so only the differences within a group tell the towers anything.
         gkey = np.column_stack([self.axis, key[:, :2]])
-        _, self.group = np.unique(gkey, axis=0, return_inverse=True)
+        _, self.group = _unique_rows(gkey)
         self.group = self.group.ravel()
         ng = int(self.group.max()) + 1
         self.group_size = np.bincount(self.group, minlength=ng)
@@ -1308,7 +1322,7 @@ class _Fitter:
                 gy = (f.predict(a + [0, h]) - f.predict(a - [0, h])) / (2 * h)
                 res[sel] += gx * (xy_cmd[sel, 0] - a[:, 0]) + gy * (xy_cmd[sel, 1] - a[:, 1])
         key = np.round(xy_cmd, 6)
-        nodes, inv = np.unique(key, axis=0, return_inverse=True)
+        nodes, inv = _unique_rows(key)
         inv = inv.ravel()
         vals = np.zeros((len(nodes), 3))
         have = np.zeros((len(nodes), 3), dtype=bool)
