@@ -118,3 +118,12 @@ def test_smoothing_chosen_by_leaving_planes_out():
         fit_carriage(planes[:2], world.spec.nominal, smoothing="cv")
     with pytest.raises(ValueError, match="'cv'"):
         fit_carriage(planes, world.spec.nominal, smoothing="auto")
+
+
+def test_noise_weights_are_the_maps_noise(fits):
+    """The fit weights each direction by the noise of its between-plane residual: z's is the maps' 1 um
+    (not the frame's tenths of a mm that the whole residual holds before the common field is fitted);
+    x-y's is their 3 um plus what the model cannot hold between the planes."""
+    _, comp, _ = fits
+    assert 0.0009 < comp.fit.sigma["z"] < 0.0015, comp.fit.sigma
+    assert NOISE[0] < comp.fit.sigma["x"] < 0.008 and NOISE[1] < comp.fit.sigma["y"] < 0.008, comp.fit.sigma
