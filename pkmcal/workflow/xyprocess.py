@@ -17,6 +17,8 @@ session: the batch is refused before any image is opened, naming the line.
 from __future__ import annotations
 
 import os
+import re
+import stat
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from pathlib import Path
 
@@ -28,7 +30,7 @@ from tqdm.auto import tqdm
 from pkmcal.common.atomic import atomic_write
 from pkmcal.common.images import read_image
 from pkmcal.errormap import ErrorMap, robust_keep
-from pkmcal.session import Session, record_line, session_file
+from pkmcal.session import OutsideSessionError, Session, record_line, session_file
 from pkmcal.vision.corners import DetectionFailure
 from pkmcal.vision.datum import RigidTransform, UnwrapResult, fit_rigid, unwrap_squares
 from pkmcal.vision.intrinsics import Intrinsics
@@ -50,13 +52,19 @@ def process_pair(root: str, row: dict, options: dict) -> dict:
     Parameters
     ----------
     root : session folder; row : the session record; options : measure_point
-        keyword arguments plus ``intrinsics`` (dict or None) and ``expected_shape``.
+        keyword arguments plus ``intrinsics`` (Intrinsics, its dict or None) and ``expected_shape``.
 
     Raises
     ------
     pkmcal.session.OutsideSessionError
         The record names an image outside the session folder (nothing is opened).
     """
+    return _measure_pair(root, row, options, checked=False)
+
+
+def _measure_pair(root: str, row: dict, options: dict, checked: bool) -> dict:
+    """:func:`process_pair`; ``checked``: the record's image names were checked to stay inside the
+    session (:func:`_check_image_names`), so they are not resolved again here."""
 
     out = {k: row[k] for k in ("point", "cycle", "direction", "seq", "x", "y", "z")}
     out.update({"frac_u": np.nan, "frac_v": np.nan, "square_white": "", "n_corners": 0, "reproj_rms_px": np.nan,
@@ -68,7 +76,7 @@ def process_pair(root: str, row: dict, options: dict) -> dict:
         if not isinstance(name, str) or not name:
             out.update(flag="corrupt_image", reason=f"{key}: the record names no image")
             return out
-        img = read_image(session_file(root, name, column=key))
+        img = read_image(Path(root) / name if checked else session_file(root, name, column=key))
         if img is None:
             out.update(flag="corrupt_image", reason=f"{row[key]}: missing, empty or not a readable PNG")
             return out
@@ -96,8 +104,57 @@ def _chunks(items, size):
         yield items[i:i + size]
 
 
+def _worker_options(options: dict) -> dict:
+    # The intrinsics built once per batch or chunk, not once per pair (0.2 ms a pair).
+    opts = dict(options)
+    if isinstance(opts.get("intrinsics"), dict):
+        opts["intrinsics"] = Intrinsics.from_dict(opts["intrinsics"])
+    return opts
+
+
 def _process_chunk(root: str, rows: list, options: dict) -> list:
-    return [process_pair(root, r, options) for r in rows]
+    # The image names were checked by process_xy_session before any worker started.
+    opts = _worker_options(options)
+    return [_measure_pair(root, r, opts, checked=True) for r in rows]
+
+
+#: A file name that cannot climb, be absolute or hold a separator: with a checked folder and no
+#: symbolic link of its own, it stays inside the session.
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9_.\-]+")
+
+
+def _check_image_names(session: Session, records) -> None:
+    """Every image name of the records checked to stay inside the session, as ``session.file`` checks.
+
+    ``session.file`` resolves every part of every path (some 175 us a name, 0.7 s for the 4106
+    images of a 2053-point cycle, before any worker could start). The images of a session lie
+    in a few folders: each folder is checked once with ``session.file``, and a plain file name
+    in a checked folder is inside when the file is not itself a symbolic link (one ``lstat``);
+    any other name, and every name that fails, goes to ``session.file``, which raises the
+    error naming the line and the column.
+    """
+    folders: dict[str, bool] = {}
+    for i, names in enumerate(zip(records["laser_png"], records["led_png"])):
+        for column, name in zip(("laser_png", "led_png"), names):
+            if not isinstance(name, str) or not name:
+                continue
+            parent, _, base = name.rpartition("/")
+            fast = bool(parent) and base not in (".", "..") and _PLAIN_NAME.fullmatch(base) is not None
+            if fast:
+                if parent not in folders:
+                    try:
+                        session.file(parent)
+                        folders[parent] = True
+                    except OutsideSessionError:
+                        folders[parent] = False
+                fast = folders[parent]
+            if fast:
+                try:
+                    fast = not stat.S_ISLNK(os.lstat(session.path / name).st_mode)
+                except OSError:
+                    pass  # a missing file cannot lead out; processing flags it
+            if not fast:
+                session.file(name, line=record_line(i), column=column)
 
 
 def process_xy_session(session_path, *, intrinsics=None, square: float = 10.0, detector: str = "opencv",
@@ -136,10 +193,7 @@ def process_xy_session(session_path, *, intrinsics=None, square: float = 10.0, d
     """
     session = Session.load(session_path, key=SCAN_KEY)
     records = session.records()
-    for i, names in enumerate(zip(records["laser_png"], records["led_png"])):
-        for column, name in zip(("laser_png", "led_png"), names):
-            if isinstance(name, str) and name:
-                session.file(name, line=record_line(i), column=column)
+    _check_image_names(session, records)
     shape = (int(session.metadata["identity"]["camera"]["height"]),
              int(session.metadata["identity"]["camera"]["width"]))
     options = {"square": float(square), "detector": detector, "locator": locator, "image_axes": image_axes,
@@ -154,7 +208,7 @@ def process_xy_session(session_path, *, intrinsics=None, square: float = 10.0, d
         # The first pair here, before any worker starts: it loads the compiled kernels
         # (numba's cache) once, and worker processes forked from this one inherit them
         # instead of each loading them again (seconds on a busy machine).
-        results.append(process_pair(root, rows[0], options))
+        results.append(_process_chunk(root, rows[:1], options)[0])
         bar.update(1)
     rest = rows[1:]
     if own:
@@ -162,8 +216,9 @@ def process_xy_session(session_path, *, intrinsics=None, square: float = 10.0, d
         executor = ProcessPoolExecutor(max_workers=n) if n > 1 and len(rest) > chunk else None
     try:
         if executor is None:
+            opts = _worker_options(options)
             for r in rest:
-                results.append(process_pair(root, r, options))
+                results.append(_measure_pair(root, r, opts, checked=True))
                 bar.update(1)
         else:
             futures = [executor.submit(_process_chunk, root, c, options) for c in _chunks(rest, chunk)]
