@@ -203,6 +203,7 @@ def as_gray(image, name: str = "image") -> np.ndarray:
 
 
 _AXES_RE = re.compile(r"^([xy])([+-])([xy])([+-])$")
+_AXES_PARSED: dict[str, np.ndarray] = {}
 
 
 def parse_image_axes(image_axes: str) -> np.ndarray:
@@ -219,6 +220,10 @@ def parse_image_axes(image_axes: str) -> np.ndarray:
         Row 0: unit image vector (x, y) that board +u roughly points along;
         row 1: the same for board +v.
     """
+    # every detection parses its image_axes: the eight answers are kept (a copy is returned)
+    known = _AXES_PARSED.get(image_axes) if isinstance(image_axes, str) else None
+    if known is not None:
+        return known.copy()
     m = _AXES_RE.match(str(image_axes).replace(" ", ""))
     if m is None or m.group(1) == m.group(3):
         raise ValueError(f"image_axes must be one of x+y+, x+y-, x-y+, x-y-, y+x+, y+x-, y-x+, y-x-; "
@@ -226,6 +231,8 @@ def parse_image_axes(image_axes: str) -> np.ndarray:
     out = np.zeros((2, 2))
     for row, (ax, sg) in enumerate(((m.group(1), m.group(2)), (m.group(3), m.group(4)))):
         out[row, 0 if ax == "x" else 1] = 1.0 if sg == "+" else -1.0
+    if isinstance(image_axes, str) and len(_AXES_PARSED) < 64:
+        _AXES_PARSED[image_axes] = out.copy()
     return out
 
 
@@ -327,7 +334,8 @@ def _subpix(gray: np.ndarray, pts: np.ndarray, half_win: int, iters: int = 40) -
     if hw_k.min() == half_win:
         # the usual case, no corner near the edge: one call
         c = pts.astype(np.float32).reshape(-1, 1, 2)
-        return cv2.cornerSubPix(gray, c, (int(half_win), int(half_win)), (-1, -1), crit).reshape(-1, 2).astype(np.float64)
+        hw = int(half_win)
+        return cv2.cornerSubPix(gray, c, (hw, hw), (-1, -1), crit).reshape(-1, 2).astype(np.float64)
     out = pts.copy()
     for hw in np.unique(hw_k):
         sel = hw_k == hw
@@ -813,6 +821,28 @@ def _fit_h_subset(lab, pts, sel, H):
 
 
 @njit(cache=True, nogil=True)
+def _fit_h_memo(lab, pts, sel, H, memo_sel, memo_lab, memo):
+    """:func:`_fit_h_subset`, skipped when the selection and its labels are those of the previous
+    call (``memo_sel``, ``memo_lab``; ``memo[0]``: a previous call exists, ``memo[1]``: it
+    succeeded), whose H is then still in ``H``: the labelling often refits the very same set."""
+    n = sel.shape[0]
+    if memo[0]:
+        same = True
+        for k in range(n):
+            if sel[k] != memo_sel[k] or (sel[k] and (lab[k, 0] != memo_lab[k, 0] or lab[k, 1] != memo_lab[k, 1])):
+                same = False
+                break
+        if same:
+            return memo[1]
+    ok = _fit_h_subset(lab, pts, sel, H)
+    memo[0] = True
+    memo[1] = ok
+    memo_sel[:] = sel
+    memo_lab[:, :] = lab
+    return ok
+
+
+@njit(cache=True, nogil=True)
 def _round_labels(labf, lab, resid):
     """Nearest integer labels of ``labf`` (N, 2) into ``lab``, and each row's largest distance to them."""
     for k in range(labf.shape[0]):
@@ -872,9 +902,12 @@ def _label_kernel(pts, e_u, e_v, s, tol, lab, ok, H):
         radii = np.array([2, 4, 8, 10**6])
     have_h = False
     Hn = np.empty((3, 3))
+    memo_sel = np.zeros(n, np.bool_)
+    memo_lab = np.empty((n, 2), np.int64)
+    memo = np.zeros(2, np.bool_)
     grow_tol = max(tol * 3, 0.08 * s)
     for radius in radii:
-        if _fit_h_subset(lab, pts, ok, Hn):
+        if _fit_h_memo(lab, pts, ok, Hn, memo_sel, memo_lab, memo):
             H[:, :] = Hn
             have_h = True
             Hi = np.linalg.inv(H)
@@ -926,7 +959,7 @@ def _label_kernel(pts, e_u, e_v, s, tol, lab, ok, H):
                     seen[n_seen, 0] = lab[k, 0]
                     seen[n_seen, 1] = lab[k, 1]
                     n_seen += 1
-        if not _fit_h_subset(lab, pts, good, Hn):
+        if not _fit_h_memo(lab, pts, good, Hn, memo_sel, memo_lab, memo):
             break
         H[:, :] = Hn
         ok[:] = good
@@ -966,11 +999,17 @@ def _label_lattice(pts: np.ndarray, axes: np.ndarray, reproj_tol: float | None =
     if status == 2:
         raise DetectionFailure("too_few_corners", f"only {len(idx)} corners agree with one homography "
                                "(need 4); the image may be blurred or the board folded")
+    labels, H = _kept_labels(lab, idx, H)
+    return idx, labels, H, s
+
+
+def _kept_labels(lab: np.ndarray, idx: np.ndarray, H: np.ndarray):
+    """The kept corners' labels shifted to start at 0, (K, 2) int, and H (3, 3) for them."""
     labels = lab[idx]
     shift = labels.min(axis=0)
     labels = labels - shift
     T = np.array([[1.0, 0, shift[0]], [0, 1.0, shift[1]], [0, 0, 1.0]])
-    return idx, labels, H @ T, s
+    return labels, H @ T
 
 
 _CELL_CENTRE = np.array([[0.5, 0.5], [0.35, 0.35], [0.65, 0.35], [0.35, 0.65], [0.65, 0.65]])
@@ -1100,14 +1139,21 @@ def _check_labels(f, px, labels, H, directions, contrast, border):
     3. Square size along both axes: each step between neighbouring corners along +u and along +v
        must be the homography's step to within 20 %.
 
-    The figures come from one compiled pass (:func:`_label_checks_kernel`). Returns the parity
-    sign (+1: cell (0, 0) is light) for the visible-board test.
+    The figures come from one compiled pass (:func:`_label_checks_kernel`), judged by
+    :func:`_judge_labels`. Returns the parity sign (+1: cell (0, 0) is light) for the
+    visible-board test.
     """
     labels = np.ascontiguousarray(labels, dtype=np.int64)
     out = np.zeros(17)
     dirs = np.zeros((2, 2)) if directions is None else np.ascontiguousarray(directions, dtype=np.float64)
     _label_checks_kernel(np.ascontiguousarray(f), np.ascontiguousarray(px, dtype=np.float64), labels,
                          np.ascontiguousarray(H, dtype=np.float64), dirs, directions is not None, float(contrast), out)
+    return _judge_labels(out, labels, directions is not None, contrast)
+
+
+def _judge_labels(out: np.ndarray, labels: np.ndarray, has_directions: bool, contrast: float) -> int:
+    """Raise the first of :func:`_check_labels`' checks that the figures ``out`` (17,) of
+    :func:`_label_checks_kernel` fail; else return the parity sign."""
     n_cells, n_agree, n_wrong, sign = int(out[0]), int(out[1]), int(out[2]), int(out[3])
     if n_cells and (sign == 0 or n_agree / n_cells < 0.8 or n_wrong > max(1, 0.1 * n_cells)):
         raise DetectionFailure(
@@ -1117,7 +1163,7 @@ def _check_labels(f, px, labels, H, directions, contrast, border):
             f"the wrong colour, median |centre - corners| {out[4]:.0f} DN against a "
             f"contrast of {contrast:.0f} DN); the corners may be labelled along a diagonal of a sheared "
             "view. Check the camera's tilt and that the board is flat")
-    if directions is not None and len(labels):
+    if has_directions and len(labels):
         cu, cv = out[5:7], out[7:9]
         tol = math.cos(math.radians(12.0))
         fit = (cu[0] > tol and cv[1] > tol) or (cu[1] > tol and cv[0] > tol)
@@ -1182,6 +1228,62 @@ def _missing_kernel(img, labels, H, border, sign, contrast):
             out[n_out, 1] = j
             n_out += 1
     return out[:n_out].copy()
+
+
+@njit(cache=True, nogil=True)
+def _finish_front_kernel(img, pts_all, dedupe_tol, border, axes):
+    """:func:`_finish` up to the labels, in one compiled call.
+
+    Merges candidates closer than ``dedupe_tol`` [px] (none when 0), drops those within
+    ``border`` [px] of the image edge, finds the edge directions and, when there are at least 4
+    corners, directions and an unambiguous lattice, labels them. Returns (status, pts (N, 2) [px]
+    kept, number after the merge, directions (2, 2), found, index (K,) of the labelled corners in
+    pts, their labels (K, 2) from 0, H (3, 3) labels -> px, s [px]): what :func:`_label_lattice`
+    returns when status is 0; anything else leaves the corners to :func:`_label_lattice`, which
+    labels them without directions or raises the failure.
+    """
+    h, w = img.shape
+    if dedupe_tol > 0 and pts_all.shape[0] >= 2:
+        pts_all = pts_all[_dedupe_kernel(pts_all, dedupe_tol)]
+    n_merged = pts_all.shape[0]
+    pts = pts_all[_inside_kernel(pts_all, border, w - 1 - border, border, h - 1 - border)]
+    n = pts.shape[0]
+    dirs = np.zeros((2, 2))
+    found = False
+    if n >= 3:
+        found = _edge_directions_kernel(img, pts, 0.3 * np.median(_nn_distances(pts)), dirs)
+    lab = np.empty((n, 2), np.int64)
+    ok = np.zeros(n, np.bool_)
+    H = np.empty((3, 3))
+    s = -1.0
+    status = -1
+    if n >= 4 and found:
+        steps = np.empty((2, 2))
+        e = np.empty((2, 2))
+        s = _lattice_steps_kernel(pts, dirs, steps)
+        if s >= 0 and _orient_steps(steps[0], steps[1], axes, e) >= 4.0:
+            status = _label_kernel(pts, e[0], e[1], s, max(2.0, 0.03 * s), lab, ok, H)
+    # the kept corners, their labels from 0 and H for those (as _kept_labels)
+    idx = np.flatnonzero(ok)
+    labels = np.empty((len(idx), 2), np.int64)
+    if status == 0:
+        for c in range(2):
+            shift = lab[idx[0], c]
+            for k in idx:
+                shift = min(shift, lab[k, c])
+            for q in range(len(idx)):
+                labels[q, c] = lab[idx[q], c] - shift
+            for r in range(3):
+                H[r, 2] += H[r, c] * shift
+    return status, pts, n_merged, dirs, found, idx, labels, H, s
+
+
+@njit(cache=True, nogil=True)
+def _finish_back_kernel(img, px, labels, H, dirs, found, contrast, border, out):
+    """The label checks' figures into ``out`` (:func:`_label_checks_kernel`) and the expected
+    corners not found (:func:`_missing_kernel`, with the checks' parity sign), in one call."""
+    _label_checks_kernel(img, px, labels, H, dirs, found, contrast, out)
+    return _missing_kernel(img, labels, H, border, int(out[3]), contrast)
 
 
 @njit(cache=True, nogil=True)
@@ -1257,35 +1359,38 @@ def _refine_predicted(gray, f, pred, hw, contrast, radius):
     return a, conv & near & (score > 0.5)
 
 
-def _finish(gray, pts, axes, border, detector, lines, quality, n_candidates, contrast=None) -> Corners:
-    """Border rejection, lattice labels, the label checks, the visible board; the shared back end.
+def _finish(gray, pts, axes, border, detector, lines, quality, n_candidates, contrast=None,
+            dedupe_tol: float = 0.0) -> Corners:
+    """Merging, border rejection, lattice labels, the label checks, the visible board; the shared back end.
 
-    After labelling (on the edge directions of the image, :func:`_edge_directions`) and the
-    homography check, :func:`_check_labels` refuses labels the homography cannot vouch for. Then
-    every lattice point in view whose four squares show the board's colours is *expected*
+    Candidates closer than ``dedupe_tol`` [px] are merged first (two that converged to one
+    corner). After labelling (on the edge directions of the image, :func:`_edge_directions`) and
+    the homography check, :func:`_check_labels` refuses labels the homography cannot vouch for.
+    Then every lattice point in view whose four squares show the board's colours is *expected*
     (:func:`_missing_kernel`); an expected corner that no candidate gave is refined from the
     homography's prediction and kept if it converges (a corner the coarse search missed: uneven
     light, the image edge). The quality dict reports ``n_expected`` and ``n_missing`` (expected
-    corners still not found).
+    corners still not found). The steps up to the labels and the checks run compiled, two calls
+    (:func:`_finish_front_kernel`, :func:`_finish_back_kernel`).
     """
     h, w = gray.shape
-    pts = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
-    inside = _inside_kernel(pts, float(border), w - 1.0 - border, float(border), h - 1.0 - border)
-    pts = pts[inside]
+    gray = np.ascontiguousarray(gray)
     f = gray
     if contrast is None:
         lo, hi = _contrast(np.ascontiguousarray(gray[::4, ::4]) if min(h, w) >= 128 else gray)
         contrast = hi - lo
     contrast = max(float(contrast), 1.0)
-    directions = None
-    if len(pts) >= 3:
-        directions = _edge_directions(f, pts, 0.3 * _median_spacing(pts))
-    idx, labels, H, s = _label_lattice(pts, axes, directions=directions)
+    status, pts, n_merged, dirs, found, idx, labels, H, s = _finish_front_kernel(
+        gray, np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2)), float(dedupe_tol),
+        float(border), np.ascontiguousarray(axes, dtype=np.float64))
+    if status != 0:
+        idx, labels, H, s = _label_lattice(pts, axes, directions=dirs if found else None)
     px = pts[idx]
-    sign = _check_labels(f, px, labels, H, directions, contrast, border)
+    out = np.zeros(17)
     # The visible board: lattice points in view (inside the border) whose cells in view (at least
     # two of the four) are squares of the right colours.
-    missing = _missing_kernel(np.ascontiguousarray(gray), labels, H, float(border), sign, contrast)
+    missing = _finish_back_kernel(gray, px, labels, H, dirs, found, contrast, float(border), out)
+    sign = _judge_labels(out, labels, found, contrast)
     n_added = 0
     if len(missing) and sign != 0:
         hw = int(quality.get("subpix_half_window") or min(max(0.07 * s, 5.0), 15.0))
@@ -1306,7 +1411,7 @@ def _finish(gray, pts, axes, border, detector, lines, quality, n_candidates, con
                 H = Hn
     order = np.lexsort((labels[:, 0], labels[:, 1]))
     q = dict(quality)
-    q.update(n_candidates=int(n_candidates), n_border_rejected=int(len(inside) - len(pts)),
+    q.update(n_candidates=int(n_candidates), n_border_rejected=int(n_merged - len(pts)),
              n_rejected=int(n_candidates - len(idx)), spacing_px=float(s),
              reproj_rms_px=_reproj_rms_kernel(H, labels, px), homography_labels_to_px=H,
              n_expected=int(len(px) + len(missing)), n_missing=int(len(missing)), n_filled=n_added,
@@ -1352,8 +1457,9 @@ def _square_size_kernel(gray, k, tiles):
 
     The gradient is OpenCV's 3 x 3 Sobel pair (BORDER_REFLECT_101) of the subsampled image and
     its magnitude, as ``cv2.Sobel`` and ``cv2.magnitude`` give them in float32 (exactly: the grey
-    levels and their sums are integers); a row of them at a time, so the compiler vectorises it.
-    The tile sums are float64 (exact for the grey levels and their squares).
+    levels and their sums are integers). Row by row, with per-column float64 sums (exact for the
+    grey levels and their squares) closed at each row of tiles, so the compiler vectorises the
+    pixel loops.
     """
     hs = (gray.shape[0] + k - 1) // k
     ws = (gray.shape[1] + k - 1) // k
@@ -1362,23 +1468,27 @@ def _square_size_kernel(gray, k, tiles):
     if th < 4 or tw < 4:
         return -1.0
     H = th * tiles
+    W = tw * tiles
     # the subsampled rows the tiles and their gradient need, as float32
     sm = np.empty((min(H + 1, hs), ws), np.float32)
     for y in range(sm.shape[0]):
         row = gray[y * k]
         for x in range(ws):
             sm[y, x] = row[x * k]
-    W = tw * tiles
     g = np.empty(W, np.float32)
-    sv = np.zeros((tiles, tiles))
-    svv = np.zeros((tiles, tiles))
-    sg = np.zeros((tiles, tiles))
+    col_v = np.zeros(W)
+    col_vv = np.zeros(W)
+    col_g = np.zeros(W)
+    contrast = np.empty((tiles, tiles))
+    mean_grad = np.empty((tiles, tiles))
+    n = th * tw
     two = np.float32(2.0)
+    last = min(W, ws - 1)
     for y in range(H):
         a = sm[abs(y - 1)]
         b = sm[y]
         c = sm[y + 1 if y + 1 < hs else hs - 2]
-        for x in range(1, min(W, ws - 1)):
+        for x in range(1, last):
             gx = (a[x + 1] - a[x - 1]) + two * (b[x + 1] - b[x - 1]) + (c[x + 1] - c[x - 1])
             gy = (c[x - 1] - a[x - 1]) + two * (c[x] - a[x]) + (c[x + 1] - a[x + 1])
             g[x] = np.sqrt(gx * gx + gy * gy)
@@ -1388,31 +1498,36 @@ def _square_size_kernel(gray, k, tiles):
             gx = (a[xp] - a[xm]) + two * (b[xp] - b[xm]) + (c[xp] - c[xm])
             gy = (c[xm] - a[xm]) + two * (c[x] - a[x]) + (c[xp] - a[xp])
             g[x] = np.sqrt(gx * gx + gy * gy)
-        ty = y // th
-        for tx in range(tiles):
-            s1 = 0.0
-            s2 = 0.0
-            s3 = 0.0
-            for x in range(tx * tw, (tx + 1) * tw):
-                v = np.float64(b[x])
-                s1 += v
-                s2 += v * v
-                s3 += g[x]
-            sv[ty, tx] += s1
-            svv[ty, tx] += s2
-            sg[ty, tx] += s3
-    n = th * tw
+        for x in range(W):
+            v = np.float64(b[x])
+            col_v[x] += v
+            col_vv[x] += v * v
+            col_g[x] += g[x]
+        if (y + 1) % th == 0:
+            ty = y // th
+            for tx in range(tiles):
+                sv = 0.0
+                svv = 0.0
+                sg = 0.0
+                for x in range(tx * tw, (tx + 1) * tw):
+                    sv += col_v[x]
+                    svv += col_vv[x]
+                    sg += col_g[x]
+                    col_v[x] = 0.0
+                    col_vv[x] = 0.0
+                    col_g[x] = 0.0
+                # a chessboard's grey levels have a standard deviation of half its contrast
+                contrast[ty, tx] = 2.0 * np.sqrt(max(n * svv - sv * sv, 0.0) / (n * n))
+                mean_grad[ty, tx] = sg / 8.0 / n
     best = 0.0
-    contrast = np.empty((tiles, tiles))
     for ty in range(tiles):
         for tx in range(tiles):
-            contrast[ty, tx] = 2.0 * np.sqrt(max(n * svv[ty, tx] - sv[ty, tx] * sv[ty, tx], 0) / (n * n))
             best = max(best, contrast[ty, tx])
     s = np.inf
     for ty in range(tiles):
         for tx in range(tiles):
             if contrast[ty, tx] >= 0.5 * best and contrast[ty, tx] >= 8.0:
-                s = min(s, 2.0 * contrast[ty, tx] / max(sg[ty, tx] / 8.0 / n, 1e-9))
+                s = min(s, 2.0 * contrast[ty, tx] / max(mean_grad[ty, tx], 1e-9))
     return s * k if s < np.inf else -1.0
 
 
@@ -1527,26 +1642,46 @@ def _detect_at_scale(gray, step, axes, border, subpix_half_window) -> Corners:
     ixx = cv2.Sobel(f, cv2.CV_32F, 2, 0, ksize=3)
     iyy = cv2.Sobel(f, cv2.CV_32F, 0, 2, ksize=3)
     ixy = cv2.Sobel(f, cv2.CV_32F, 1, 1, ksize=3)
-    # The saddle response, its 5 x 5 maxima and their sub-pixel peaks in one compiled pass.
-    cs, rmax = _saddle_kernel(ixx, iyy, ixy, np.float32(16.0 * contrast * contrast))
-    if len(cs) == 0:
+    # The saddle response, its 5 x 5 maxima, their sub-pixel peaks and the X-junction test in one
+    # compiled call.
+    pts, n_saddles, rmax, s_small = _candidates_kernel(f, ixx, iyy, ixy, np.float32(16.0 * contrast * contrast),
+                                                       float(contrast), int(step))
+    if n_saddles == 0:
         raise DetectionFailure("too_few_corners", "the LED image has contrast but no chessboard X-junction "
                                f"(saddle response max {float(rmax):.4f}); the view must hold at least 4 "
                                "corners: raise the camera, or check the board and the focus")
-    s_small = _median_spacing(cs) if len(cs) >= 2 else 12.0
-    score = _x_junction_score(f, cs, max(2.0, 0.25 * s_small), contrast)
-    cs = cs[score > 0.5]
-    n_cand = len(cs)
+    n_cand = len(pts)
     if n_cand == 0:
         raise DetectionFailure("too_few_corners", "saddle points were found but none looks like a chessboard "
                                "X-junction; check the board is in view, lit and in focus")
-    pts = (cs + 0.5) * step - 0.5
     spacing = s_small * step
     hw = subpix_half_window or int(min(max(0.07 * spacing, 5.0), 15.0))
     pts = _subpix(gray, pts, hw)
-    pts = _dedupe(pts, 0.2 * spacing)
     return _finish(gray, pts, axes, border, "opencv", None, {"coarse_step": step, "subpix_half_window": hw},
-                   n_cand, contrast)
+                   n_cand, contrast, dedupe_tol=0.2 * spacing)
+
+
+@njit(cache=True, nogil=True)
+def _candidates_kernel(f, ixx, iyy, ixy, denom, contrast, step):
+    """The coarse search's candidates: ((K, 2) full-resolution positions [px], saddles found,
+    response max, median saddle spacing [coarse px]).
+
+    The saddles of :func:`_saddle_kernel` that pass the X-junction ring test on the blurred
+    coarse image ``f`` (:func:`_x_junction_kernel`, radius a quarter of their median spacing, 2
+    coarse px at least), mapped to full-resolution pixel centres.
+    """
+    cs, rmax = _saddle_kernel(ixx, iyy, ixy, denom)
+    n = cs.shape[0]
+    s_small = np.median(_nn_distances(cs)) if n >= 2 else 12.0
+    score = _x_junction_kernel(f, cs, max(2.0, 0.25 * s_small), contrast)
+    out = np.empty((n, 2))
+    m = 0
+    for k in range(n):
+        if score[k] > 0.5:
+            out[m, 0] = (cs[k, 0] + 0.5) * step - 0.5
+            out[m, 1] = (cs[k, 1] + 0.5) * step - 0.5
+            m += 1
+    return out[:m].copy(), n, rmax, s_small
 
 
 @njit(cache=True, nogil=True)
@@ -1601,16 +1736,10 @@ def _saddle_kernel(ixx, iyy, ixy, denom):
     return out[:n].copy(), rmax
 
 
-def _dedupe(pts: np.ndarray, tol: float) -> np.ndarray:
-    """Merge points closer than ``tol`` [px] (two candidates that converged to one corner)."""
-    if len(pts) < 2:
-        return pts
-    return pts[_dedupe_kernel(np.ascontiguousarray(pts, dtype=np.float64), float(tol))]
-
-
 @njit(cache=True, nogil=True)
 def _dedupe_kernel(pts, tol):
-    """(N,) bool: the points kept by :func:`_dedupe`, each before the later ones within ``tol``."""
+    """(N,) bool: which of (N, 2) ``pts`` [px] to keep when merging points closer than ``tol`` [px]
+    (two candidates that converged to one corner): each point before the later ones."""
     n = pts.shape[0]
     keep = np.ones(n, np.bool_)
     for k in range(n):
