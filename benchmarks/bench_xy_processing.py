@@ -1,13 +1,16 @@
 """Processing one 2053-point x-y cycle from the PNG files on disk; one JSON line.
 
 Scans one cycle of the paper's 5 mm grid on paper_like (images to a temporary
-folder, ~1 GB), then processes every image pair (corners, homography, laser
+folder, ~1.2 GB), then processes every image pair (corners, homography, laser
 spot) with a process pool over all cores. Beside it, in the same process: the
 same work on one core for a subset of 200 pairs (CPU time per pair,
 ``time.thread_time``, PNG decoding included), current and baseline in turn on
 each pair: the baseline is the code before issue 14's speed work (OpenCV's
-``cv2.imdecode`` and the frozen copy ``benchmarks/baseline_vision``); and the
-paper's Table I (23 min a cycle).
+``cv2.imdecode`` and the frozen copy ``benchmarks/baseline_vision``); the PNG
+decoding of a pair alone (``read_image`` against ``cv2.imdecode``, on the same
+files, which the scan wrote with ``encode_png``), and the same decoding of the
+pair written as OpenCV writes it (``cv2.imencode``, Huffman-only, as the scan
+did before); and the paper's Table I (23 min a cycle).
 Target (issue 14): the whole cycle in at most 10 s on this 2-core machine.
 Usage: python benchmarks/bench_xy_processing.py [--spacing MM]
 """
@@ -23,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pkmcal.common.images import decode_grey_png
 from pkmcal.drivers import open_sim_rig
 from pkmcal.workflow.procedures import run_xy_scan
 from pkmcal.session import Session
@@ -67,6 +71,17 @@ def main():
         opts = {"square": 10.0, "detector": "opencv", "locator": "weighted", "image_axes": "x+y-",
                 "expected_shape": (875, 700), "intrinsics": None}
         cur, base = [], []
+        dec = {"fast_decoder_encode_png_file": [], "cv2_imdecode_encode_png_file": [],
+               "fast_decoder_opencv_written": [], "cv2_imdecode_opencv_written": []}
+        cv_flags = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+        new_bytes = old_bytes = 0
+
+        def cpu(key, fn, items):
+            t = time.thread_time()
+            out = [fn(b) for b in items]
+            dec[key].append(time.thread_time() - t)
+            return out
+
         for r in rows:
             t = time.thread_time()
             process_pair(str(path), r, opts)
@@ -74,6 +89,16 @@ def main():
             t = time.thread_time()
             baseline_pair(str(path), r, opts)
             base.append(time.thread_time() - t)
+            # The pair's two files decoded from their bytes, and the same pixels as OpenCV writes
+            # them (its adaptive filters: the scan's format before issue 14).
+            new = [(path / r[k]).read_bytes() for k in ("laser_png", "led_png")]
+            imgs = cpu("fast_decoder_encode_png_file", decode_grey_png, new)
+            cpu("cv2_imdecode_encode_png_file", lambda b: cv2.imdecode(np.frombuffer(b, np.uint8), -1), new)
+            old = [cv2.imencode(".png", im, cv_flags)[1].tobytes() for im in imgs]
+            cpu("fast_decoder_opencv_written", decode_grey_png, old)
+            cpu("cv2_imdecode_opencv_written", lambda b: cv2.imdecode(np.frombuffer(b, np.uint8), -1), old)
+            new_bytes += sum(map(len, new))
+            old_bytes += sum(map(len, old))
         per_pair_1core = float(np.median(cur))
         per_pair_base = float(np.median(base))
     flagged = int((res["flag"] != "").sum())
@@ -84,6 +109,10 @@ def main():
         "per_pair_cpu_ms_one_core_incl_png_decode": round(per_pair_1core * 1000, 2),
         "baseline_per_pair_cpu_ms_one_core": round(per_pair_base * 1000, 2),
         "speedup_per_pair_vs_baseline": round(per_pair_base / per_pair_1core, 2),
+        "png_decode_cpu_ms_per_pair": {k: round(float(np.median(v)) * 1000, 2) for k, v in dec.items()},
+        "png_kb_per_stop": {"encode_png": round(new_bytes / len(rows) / 1e3, 1),
+                            "cv2_imencode_huffman": round(old_bytes / len(rows) / 1e3, 1)},
+        "workers": os.cpu_count(),
         "baseline": "cv2.imdecode + frozen copy benchmarks/baseline_vision (pkmcal 37b1cce)",
         "one_core_extrapolated_s": round(per_pair_1core * len(res), 1),
         "speedup_all_cores": round(per_pair_1core * len(res) / t_all, 2),
