@@ -92,11 +92,18 @@ def _levels_kernel(gray, step, out):
     """:func:`_hist_levels` compiled: the histogram of every ``step``-th pixel in each direction;
     the percentiles found as calcHist + cumsum + searchsorted find them (the share in float32,
     compared in float64); out = (p05, p50, p95, p98, mean, saturated fraction)."""
-    hist = np.zeros(256, np.int64)
+    # Four partial histograms, one per pixel column modulo 4: neighbouring pixels of one grey level
+    # would otherwise wait on each other's increment of the same bin.
+    part = np.zeros((4, 256), np.int64)
     h, w = gray.shape
     for i in range(0, h, step):
+        k = 0
         for j in range(0, w, step):
-            hist[gray[i, j]] += 1
+            part[k, gray[i, j]] += 1
+            k = (k + 1) & 3
+    hist = np.zeros(256, np.int64)
+    for v in range(256):
+        hist[v] = part[0, v] + part[1, v] + part[2, v] + part[3, v]
     total = 0
     for v in range(256):
         total += hist[v]
