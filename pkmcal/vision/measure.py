@@ -176,6 +176,38 @@ def _apply_h(H: np.ndarray, pts) -> np.ndarray:
     return cv2.perspectiveTransform(pts, np.asarray(H, dtype=np.float64)).reshape(-1, 2)
 
 
+@njit(cache=True, nogil=True)
+def _inverse_and_errors(H, board, px_u, H_inv, err):
+    """H_inv = H^-1 (3 x 3, by the adjugate) and err[k] = |H_inv(board[k]) - px_u[k]| [px].
+
+    Compiled: two np.linalg.inv calls and the mapping of the corners cost a tenth of a
+    measurement's CPU time in numpy.
+    """
+    a, b, c = H[0, 0], H[0, 1], H[0, 2]
+    d, e, f = H[1, 0], H[1, 1], H[1, 2]
+    g, h, k = H[2, 0], H[2, 1], H[2, 2]
+    A = e * k - f * h
+    B = f * g - d * k
+    C = d * h - e * g
+    det = a * A + b * B + c * C
+    H_inv[0, 0] = A / det
+    H_inv[0, 1] = (c * h - b * k) / det
+    H_inv[0, 2] = (b * f - c * e) / det
+    H_inv[1, 0] = B / det
+    H_inv[1, 1] = (a * k - c * g) / det
+    H_inv[1, 2] = (c * d - a * f) / det
+    H_inv[2, 0] = C / det
+    H_inv[2, 1] = (b * g - a * h) / det
+    H_inv[2, 2] = (a * e - b * d) / det
+    for n in range(board.shape[0]):
+        u = board[n, 0]
+        v = board[n, 1]
+        w = H_inv[2, 0] * u + H_inv[2, 1] * v + H_inv[2, 2]
+        x = (H_inv[0, 0] * u + H_inv[0, 1] * v + H_inv[0, 2]) / w
+        y = (H_inv[1, 0] * u + H_inv[1, 1] * v + H_inv[1, 2]) / w
+        err[n] = np.sqrt((x - px_u[n, 0]) ** 2 + (y - px_u[n, 1]) ** 2)
+
+
 def _median(v: np.ndarray) -> float:
     """Median of a short 1-D array (np.median's generality costs more than the sort)."""
     s = np.sort(v)
@@ -335,9 +367,10 @@ def measure_point(laser_image, led_image, *, intrinsics=None, square: float = 10
     keep = np.ones(len(px), bool)
     # With distortion removed, a corner off by more than a pixel is a wrong detection.
     refit = False
+    H_inv = np.empty((3, 3))
+    err = np.empty(len(px))
     for _ in range(2):
-        d = _apply_h(np.linalg.inv(H), board) - px_u
-        err = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+        _inverse_and_errors(H, board, px_u, H_inv, err)
         bad = keep & (err > max(1.0, 6.0 * _median(err[keep])))
         if not bad.any() or keep.sum() - bad.sum() < 4:
             break
@@ -345,10 +378,7 @@ def measure_point(laser_image, led_image, *, intrinsics=None, square: float = 10
         refit = True
         H, _ = cv2.findHomography(px_u[keep], board[keep], 0)
     H = H / H[2, 2]
-    H_inv = np.linalg.inv(H)
-    if refit:
-        d = _apply_h(H_inv, board) - px_u
-        err = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+    _inverse_and_errors(H, board, px_u, H_inv, err)
     reproj = float(np.sqrt(np.mean(err[keep] ** 2)))
 
     if locator == "weighted":
