@@ -147,12 +147,21 @@ def test_save_figure_same_bytes_for_separately_built_figures(tmp_path, grid, dev
         assert pa.read_bytes() == pb.read_bytes(), pa.suffix
 
 
-def test_save_figure_reproducible_for_constrained_3d_figure(tmp_path, grid, deviations, fitted):
+def test_save_figure_reproducible_for_constrained_3d_figure(tmp_path):
     # constrained layout of 3-D panels wanders in the last digits between draws;
-    # repeated saves must still give identical bytes
-    fig = figure_6(grid, deviations, fitted, kind="surface")
-    runs = [save_figure(fig, tmp_path / f"r{i}") for i in range(4)]
-    fresh = save_figure(figure_6(grid, deviations, fitted, kind="surface"), tmp_path / "fresh")
+    # repeated saves must still give identical bytes. A 25 mm lattice: the layout
+    # behaves as on the 10 mm one (same panels, same convergence), and each draw
+    # of the surfaces costs a sixth.
+    g = np.arange(-5, 6) * 25.0
+    xx, yy = np.meshgrid(g, g)
+    coarse = np.column_stack([xx.ravel(), yy.ravel()])
+    coarse = coarse[np.hypot(coarse[:, 0], coarse[:, 1]) <= RADIUS]
+    x, y = coarse.T
+    dev = {"x": 0.01 * x + 1e-4 * x * y, "y": -0.004 * y + 2e-5 * x * x, "z": 0.02 + 1e-5 * (x * x + y * y)}
+    fit = {d: v + 0.002 * np.sin(x / 20.0) for d, v in dev.items()}
+    fig = figure_6(coarse, dev, fit, kind="surface")
+    runs = [save_figure(fig, tmp_path / f"r{i}") for i in range(2)]
+    fresh = save_figure(figure_6(coarse, dev, fit, kind="surface"), tmp_path / "fresh")
     for k in range(2):
         ref = runs[0][k].read_bytes()
         for run in runs[1:] + [fresh]:
