@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pkmcal.studies.demo import run_demo
-from pkmcal.studies.volumetric import run_volumetric_demo
+from pkmcal.studies.volumetric import VOLUMETRIC_SCHEMES, run_volumetric_demo
 
 __all__ = ["add_parser"]
 
@@ -20,11 +20,30 @@ def _heights(text: str) -> list[float]:
     return out
 
 
+_SCHEME_CHOICES = VOLUMETRIC_SCHEMES + ("carriage-cv",)
+
+
+def _schemes(text: str | None) -> tuple[str, ...]:
+    """``--schemes carriage,carriage-cv`` -> the volumetric schemes, naming the option on an unknown one."""
+    if text is None:
+        return VOLUMETRIC_SCHEMES
+    names = tuple(p.strip() for p in str(text).split(",") if p.strip())
+    bad = [n for n in names if n not in _SCHEME_CHOICES]
+    if bad or not names:
+        raise ValueError(f"--schemes: {', '.join(bad) if bad else 'no scheme given'}; choose among "
+                         f"{', '.join(_SCHEME_CHOICES)}, separated by commas, e.g. --schemes carriage,carriage-cv")
+    return names
+
+
 def _demo(args) -> int:
     protocol = "paper" if args.paper else "quick" if args.quick else "default"
+    if args.schemes is not None and args.heights is None:
+        raise ValueError("--schemes chooses the volumetric schemes: give --heights too (e.g. --heights 0,100,200), "
+                         "or leave --schemes out for the paper's single plane")
     if args.heights is not None:
         result = run_volumetric_demo(args.out, machine=args.machine, heights=_heights(args.heights),
                                      protocol=protocol, spacing=args.spacing, cycles=args.cycles, seed=args.seed,
+                                     schemes=_schemes(args.schemes),
                                      resume=args.resume, progress=not args.no_progress, force=args.force)
         print(f"results written to {result.out}/ (read summary.md first)")
         t = result.table2
@@ -76,4 +95,8 @@ def add_parser(sub) -> None:
                         "[mm] (0: the table; others: a 12 mm plate on gauge-block stacks), fit the volumetric schemes "
                         "and verify them at and between the planes and 20 mm above the top one, e.g. --heights "
                         "0,100,200 (docs/volumetric.md). Without it the demo calibrates one plane, as the paper does")
+    d.add_argument("--schemes", metavar="S1,S2,...",
+                   help="with --heights: the volumetric schemes to fit, among " + ", ".join(_SCHEME_CHOICES)
+                        + " (default: " + ",".join(VOLUMETRIC_SCHEMES) + "; carriage-cv chooses the carriage "
+                        "scheme's smoothing by leaving each plane out: three planes or more, about 13 fits)")
     d.set_defaults(func=_demo)

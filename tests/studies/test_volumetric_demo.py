@@ -2,6 +2,7 @@
 
 import pytest
 
+import pkmcal.cli.demo as demo_cli
 from pkmcal.cli.main import main
 from pkmcal.studies.volumetric import run_volumetric_demo
 from pkmcal.volumetric import load_compensation, load_volumetric
@@ -36,3 +37,27 @@ def test_bad_heights_are_refused_naming_the_option(tmp_path, capsys, heights, wo
     err = capsys.readouterr().err
     assert words in err
     assert not (tmp_path / "o" / "sessions").exists()
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--heights", "0,100,200", "--schemes", "carriage,spline9"], "--schemes: spline9; choose among"),
+    (["--heights", "0,100,200", "--schemes", ","], "--schemes: no scheme given"),
+    (["--schemes", "carriage"], "give --heights too")])
+def test_bad_schemes_are_refused_naming_the_option(tmp_path, capsys, argv, words):
+    assert main(["demo", *argv, "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert words in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_schemes_option_reaches_the_volumetric_demo(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake(out, **kw):
+        seen.update(kw)
+        raise RuntimeError("stop here: only the options are checked")
+
+    monkeypatch.setattr(demo_cli, "run_volumetric_demo", fake)
+    assert main(["demo", "--heights", "0,100,200", "--schemes", "carriage, carriage-cv", "--out",
+                 str(tmp_path / "o"), "--no-progress"]) == 2
+    assert seen["schemes"] == ("carriage", "carriage-cv")
+    assert seen["heights"] == [0.0, 100.0, 200.0]
