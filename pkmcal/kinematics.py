@@ -38,6 +38,10 @@ __all__ = [
     "carriage_joints",
     "carriages_from_position",
     "position_from_carriages",
+    "GEOMETRY_PARAMETER_ORDER",
+    "position_carriage_jacobian",
+    "position_parameter_jacobian",
+    "inverse_kinematics_jacobian",
     "sphere_intersection",
     "trilaterate",
 ]
@@ -403,3 +407,185 @@ def position_from_carriages(geometry: DeltaGeometry, carriages) -> np.ndarray:
     P = [[feet[k, j] + a[:, k] * u[k, j] for j in range(3)] for k in range(3)]
     r = _trilaterate(P, c["L"], q) + c["tool"]
     return r[0] if single else r
+
+
+GEOMETRY_PARAMETER_ORDER: tuple[str, ...] = (
+    ("tower_radius",)
+    + tuple(f"{n}_{t}" for n in ("endstop_offset", "tower_angles", "rod_length", "tower_tilt_radial",
+                                  "tower_tilt_tangential", "carriage_scale") for t in "ABC"))
+"""The 19 geometry parameters of :func:`position_parameter_jacobian`, in its column order: the tower
+radius, then per tower (A, B, C) the endstop offsets, tower angles, rod lengths, radial tilts,
+tangential tilts and carriage scales (mm, deg, -; the tool offset is not among them)."""
+
+
+def _rig_terms(geometry: DeltaGeometry, q: np.ndarray):
+    """Carriage joints C (N, 3 towers, 3), effector points p (N, 3) and the rod vectors w = C - p (N, 3, 3)
+    at carriages ``q`` (N, 3); raises :class:`UnreachableError` like :func:`position_from_carriages`."""
+    c = geometry._arrays()
+    a = c["s"] * q + c["o"]
+    P = [[c["feet"][k, j] + a[:, k] * c["u"][k, j] for j in range(3)] for k in range(3)]
+    p = _trilaterate(P, c["L"], q)
+    C = np.stack([np.stack(P[k], axis=1) for k in range(3)], axis=1)
+    return C, p, C - p[:, None, :]
+
+
+def _solve3(W: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with W x = b for (N, 3, 3) W and (N, 3, m) b, by the adjugate (cross products of W's rows, in
+    components): several times faster than a batched ``np.linalg.solve`` on small systems."""
+    (a0, a1, a2), (b0, b1, b2), (e0, e1, e2) = [[W[:, i, j] for j in range(3)] for i in range(3)]
+    # W^-1 = [c0 c1 c2] / det: the columns are the cross products w1 x w2, w2 x w0, w0 x w1.
+    c0 = (b1 * e2 - b2 * e1, b2 * e0 - b0 * e2, b0 * e1 - b1 * e0)
+    c1 = (e1 * a2 - e2 * a1, e2 * a0 - e0 * a2, e0 * a1 - e1 * a0)
+    c2 = (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
+    inv_det = 1.0 / (a0 * c0[0] + a1 * c0[1] + a2 * c0[2])
+    out = np.empty(b.shape)
+    for j in range(3):
+        out[:, j, :] = ((c0[j] * inv_det)[:, None] * b[:, 0, :] + (c1[j] * inv_det)[:, None] * b[:, 1, :]
+                        + (c2[j] * inv_det)[:, None] * b[:, 2, :])
+    return out
+
+
+def inverse_kinematics_jacobian(geometry: DeltaGeometry, position) -> np.ndarray:
+    """dh/dr of the inverse kinematics, analytic: (N, 3, 3) [mm/mm].
+
+    ``J[n, i, k]`` is the change of joint coordinate i per mm of TCP motion along axis k. From the rod
+    constraints: ``dq_i = w_i . dr / (s_i w_i . u_i)`` with ``w_i = C_i(q_i) - p`` (no solve); the
+    inverse of :func:`position_carriage_jacobian`.
+
+    Parameters
+    ----------
+    geometry : DeltaGeometry
+    position : (N, 3) or (3,) array_like
+        TCP positions [mm].
+
+    Returns
+    -------
+    jacobian : (N, 3, 3) or (3, 3) ndarray
+
+    Raises
+    ------
+    UnreachableError
+        As :func:`carriages_from_position`.
+
+    Examples
+    --------
+    >>> g = DeltaGeometry()
+    >>> J = inverse_kinematics_jacobian(g, [0.0, 0.0, 0.0])
+    >>> bool(np.allclose(J[:, 2], 1.0))  # the tool up by 1 mm: every carriage up by 1 mm
+    True
+    """
+    r, single = _as_points(position, "position")
+    q = carriages_from_position(geometry, r)
+    c = geometry._arrays()
+    a = c["s"] * q + c["o"]
+    w = c["feet"][None] + a[:, :, None] * c["u"][None] - (r - c["tool"])[:, None, :]
+    d = c["s"] * np.einsum("nkj,kj->nk", w, c["u"])
+    J = w / d[:, :, None]
+    return J[0] if single else J
+
+
+def position_carriage_jacobian(geometry: DeltaGeometry, carriages) -> np.ndarray:
+    """dg/dq of the forward kinematics, analytic: (N, 3, 3) [mm/mm].
+
+    ``J[n, k, i]`` is how far the TCP moves along axis k per unit of joint coordinate i. From the rod
+    constraints ``|C_i - p|^2 = L_i^2``: ``w_i . dp = s_i (w_i . u_i) dq_i`` with ``w_i = C_i - p``,
+    so ``J = W^-1 diag(s_i w_i . u_i)`` (W the rows w_i). The inverse kinematics' derivative dh/dr is
+    its inverse.
+
+    Parameters
+    ----------
+    geometry : DeltaGeometry
+    carriages : (N, 3) or (3,) array_like
+        Joint coordinates q_k [mm].
+
+    Returns
+    -------
+    jacobian : (N, 3, 3) or (3, 3) ndarray
+
+    Raises
+    ------
+    UnreachableError
+        As :func:`position_from_carriages`.
+
+    Examples
+    --------
+    >>> g = DeltaGeometry()
+    >>> J = position_carriage_jacobian(g, carriages_from_position(g, [0.0, 0.0, 0.0]))
+    >>> bool(np.allclose(J.sum(axis=1), [0.0, 0.0, 1.0]))  # every carriage up by 1: the tool up by 1
+    True
+    """
+    q, single = _as_points(carriages, "carriages")
+    c = geometry._arrays()
+    _, _, w = _rig_terms(geometry, q)
+    d = c["s"] * np.einsum("nkj,kj->nk", w, c["u"])
+    J = _solve3(w, d[:, :, None] * np.eye(3)[None])
+    return J[0] if single else J
+
+
+def position_parameter_jacobian(geometry: DeltaGeometry, carriages) -> np.ndarray:
+    """Derivative of the forward kinematics g by the geometry, analytic: (N, 3, 19).
+
+    ``J[n, k, m]`` is the derivative of TCP coordinate k [mm] at carriages ``q[n]`` (held fixed) by
+    parameter m of :data:`GEOMETRY_PARAMETER_ORDER`, per mm, per degree or per unit of scale. From the
+    rod constraints ``|C_i - p|^2 = L_i^2`` (implicit-function theorem):
+    ``w_i . dp = w_i . dC_i - L_i dL_i`` with ``w_i = C_i - p``, where C_i = B_i + (s_i q_i + o_i) u_i
+    moves with the tower radius and angle (the foot B_i), the tilts (the unit direction u_i), the
+    endstop offset and the scale.
+
+    Parameters
+    ----------
+    geometry : DeltaGeometry
+    carriages : (N, 3) or (3,) array_like
+        Joint coordinates q_k [mm].
+
+    Returns
+    -------
+    jacobian : (N, 3, 19) or (3, 19) ndarray
+
+    Raises
+    ------
+    UnreachableError
+        As :func:`position_from_carriages`.
+
+    Examples
+    --------
+    >>> g = DeltaGeometry()
+    >>> J = position_parameter_jacobian(g, carriages_from_position(g, [0.0, 0.0, 0.0]))
+    >>> bool(np.allclose(J[:, 1:4].sum(axis=1), [0.0, 0.0, 1.0]))  # all endstops up by 1 mm
+    True
+    """
+    q, single = _as_points(carriages, "carriages")
+    c = geometry._arrays()
+    _, _, w = _rig_terms(geometry, q)
+    n = len(q)
+    th = np.radians(geometry.tower_angles)
+    radial = np.stack([np.cos(th), np.sin(th), np.zeros(3)], axis=1)
+    tangential = np.stack([-np.sin(th), np.cos(th), np.zeros(3)], axis=1)
+    ta = np.tan(np.radians(geometry.tower_tilt_radial))
+    tb = np.tan(np.radians(geometry.tower_tilt_tangential))
+    u = c["u"]
+    vnorm = np.sqrt(1.0 + ta * ta + tb * tb)[:, None]
+
+    def unit_change(dv):
+        # d(v/|v|) = (I - u u^T) dv / |v|, per tower.
+        return (dv - (dv * u).sum(axis=1, keepdims=True) * u) / vnorm
+
+    deg = np.pi / 180.0
+    du_th = unit_change(ta[:, None] * tangential - tb[:, None] * radial) * deg
+    du_a = unit_change((1.0 + ta * ta)[:, None] * radial) * deg
+    du_b = unit_change((1.0 + tb * tb)[:, None] * tangential) * deg
+    a = c["s"] * q + c["o"]                                                  # (N, 3) travel along the towers
+    wu = np.einsum("nkj,kj->nk", w, u)
+    # b[n, i, m] = w_i . dC_i/dm - L_i dL_i/dm: tower i's constraint change by parameter m.
+    b = np.zeros((n, 3, 19))
+    b[:, :, 0] = np.einsum("nkj,kj->nk", w, radial)
+    towers = np.arange(3)
+    b[:, towers, 1 + towers] = wu
+    b[:, towers, 4 + towers] = (np.einsum("nkj,kj->nk", w, geometry.tower_radius * deg * tangential)
+                                + a * np.einsum("nkj,kj->nk", w, du_th))
+    b[:, towers, 7 + towers] = -c["L"]
+    b[:, towers, 10 + towers] = a * np.einsum("nkj,kj->nk", w, du_a)
+    b[:, towers, 13 + towers] = a * np.einsum("nkj,kj->nk", w, du_b)
+    b[:, towers, 16 + towers] = q * wu
+    J = _solve3(w, b)
+    return J[0] if single else J
