@@ -63,7 +63,8 @@ from scipy.optimize import least_squares
 
 from pkmcal.common.inversion import fixed_point_inverse
 from pkmcal.errormap import ErrorMap
-from pkmcal.kinematics import DeltaGeometry, UnreachableError, carriages_from_position, position_from_carriages
+from pkmcal.kinematics import (DeltaGeometry, UnreachableError, carriages_from_position, inverse_kinematics_jacobian,
+                               position_carriage_jacobian, position_from_carriages, position_parameter_jacobian)
 
 __all__ = ["FAMILIES", "DATUM_PARAMETERS", "PRESETS", "GEOMETRY_NAMES", "DeltaModel", "Degeneracy",
            "IdentificationResult", "Observation", "identify_geometry", "identify_observations",
@@ -117,6 +118,7 @@ GEOMETRY_NAMES: tuple[str, ...] = ("tower_radius",) + tuple(f"{n}_{t}" for n in 
 _N_GEO = len(GEOMETRY_NAMES)
 _UNITS = {"tower_radius": "mm", **{f"{n}_{t}": FAMILIES[n][2] for n in _TRIPLES for t in TOWERS},
           **{k: v[1] for k, v in DATUM_PARAMETERS.items()}}
+_DATUM_COLUMN = {n: _N_GEO + i for i, n in enumerate(DATUM_PARAMETERS)}
 _SCALES = np.array([FAMILIES["tower_radius"][1]] + [FAMILIES[n][1] for n in _TRIPLES for _ in TOWERS])
 
 _SOLVE_TOL = 1e-12
@@ -225,6 +227,80 @@ class DeltaModel:
         """(N, 3) commands -> (N, 3) physical positions [mm] (the forward map f_m)."""
         c = np.atleast_2d(np.asarray(commands, dtype=float))
         return self.physical_from_carriages(carriages_from_position(self.nominal, c))
+
+    def parameter_jacobian(self, carriages) -> np.ndarray:
+        """Derivative of :meth:`physical_from_carriages` by the geometry and the datum: (N, 3, 23).
+
+        Parameters
+        ----------
+        carriages : (N, 3) array_like
+            Joint coordinates [mm], held fixed.
+
+        Returns
+        -------
+        jacobian : (N, 3, 23) ndarray
+            ``J[n, k, m]``: derivative of physical coordinate k [mm] by parameter m, the 19 of
+            :data:`GEOMETRY_NAMES` (per mm, deg or unit of scale; analytic, by
+            :func:`pkmcal.kinematics.position_parameter_jacobian`), then the 4 of
+            :data:`DATUM_PARAMETERS` in their order (per mm or deg).
+
+        Raises
+        ------
+        UnreachableError
+            Carriages the geometry cannot reach.
+        """
+        q = np.atleast_2d(np.asarray(carriages, dtype=float))
+        G = position_parameter_jacobian(self.geometry, q)
+        p = position_from_carriages(self.geometry, q)
+        phi = math.radians(self.datum["xy_rotation"])
+        cs, sn = math.cos(phi), math.sin(phi)
+        J = np.zeros((len(q), 3, _N_GEO + len(DATUM_PARAMETERS)))
+        J[:, 0, :_N_GEO] = cs * G[:, 0] - sn * G[:, 1]
+        J[:, 1, :_N_GEO] = sn * G[:, 0] + cs * G[:, 1]
+        J[:, 2, :_N_GEO] = G[:, 2]
+        for name, col in _DATUM_COLUMN.items():
+            if name == "xy_rotation":
+                J[:, 0, col] = -math.radians(1.0) * (sn * p[:, 0] + cs * p[:, 1])
+                J[:, 1, col] = math.radians(1.0) * (cs * p[:, 0] - sn * p[:, 1])
+            else:
+                J[:, "xyz".index(name[0]), col] = 1.0
+        return J
+
+    def command_jacobian(self, commands, inverse: bool = False) -> np.ndarray:
+        """Derivative of :meth:`physical_from_command` by the command: (N, 3, 3) [mm/mm], analytic.
+
+        ``R (dg/dq) (dh_nominal/dr)`` at q = h(command): the true machine's forward derivative
+        (:func:`pkmcal.kinematics.position_carriage_jacobian`) after the controller's inverse
+        kinematics (:func:`pkmcal.kinematics.inverse_kinematics_jacobian`).
+
+        Parameters
+        ----------
+        commands : (N, 3) array_like
+            Commanded positions [mm].
+        inverse : bool
+            Return the inverse matrices instead (the command's change per mm of physical motion),
+            as ``(dg_nominal/dq) (dh/dr) R^T`` without a solve.
+
+        Raises
+        ------
+        UnreachableError
+            Commands outside the nominal or the true workspace.
+        """
+        c = np.atleast_2d(np.asarray(commands, dtype=float))
+        q = carriages_from_position(self.nominal, c)
+        phi = math.radians(self.datum["xy_rotation"])
+        cs, sn = math.cos(phi), math.sin(phi)
+        if inverse:
+            # The true position before the datum (the inverse kinematics' own frame).
+            p = position_from_carriages(self.geometry, q)
+            J = position_carriage_jacobian(self.nominal, q) @ inverse_kinematics_jacobian(self.geometry, p)
+            if phi:
+                J[:, :, 0], J[:, :, 1] = cs * J[:, :, 0] - sn * J[:, :, 1], sn * J[:, :, 0] + cs * J[:, :, 1]
+            return J
+        J = position_carriage_jacobian(self.geometry, q) @ inverse_kinematics_jacobian(self.nominal, c)
+        if phi:
+            J[:, 0], J[:, 1] = cs * J[:, 0] - sn * J[:, 1], sn * J[:, 0] + cs * J[:, 1]
+        return J
 
     def command_from_physical(self, targets, start=None) -> np.ndarray:
         """(N, 3) physical targets -> (N, 3) commands that reach them [mm].
@@ -844,9 +920,8 @@ class _Problem:
             return np.full(self.m, 1e3)
         return np.concatenate([self.weights[o.direction] * r for o, r in zip(self.obs, parts)])
 
-    def jacobian(self, ug, ud, directions: np.ndarray | None = None, h: float = 1e-5,
-                 central: bool = True) -> np.ndarray:
-        """Jacobian of the weighted residuals along the columns of ``directions``.
+    def jacobian(self, ug, ud, directions: np.ndarray | None = None) -> np.ndarray:
+        """Jacobian of the weighted residuals along the columns of ``directions`` (analytic).
 
         Parameters
         ----------
@@ -854,72 +929,62 @@ class _Problem:
             The point (scaled geometric and datum variables).
         directions : (n_g + n_d, k) ndarray or None
             Directions in the variable space (None: the unit vectors).
-        h : float
-            Difference step in the scaled variables.
-        central : bool
-            Central differences (else forward).
+
+        Returns
+        -------
+        (m, k) ndarray
 
         Notes
         -----
-        Residuals that need an inner solve (the command reaching a height or a
-        target) are differentiated by the implicit-function theorem: the
-        positions reached are differenced at fixed commands, and the solve's
-        sensitivity comes from the 3 x 3 derivative of position by command. So
-        a Jacobian costs about one model evaluation per direction and no
-        solves.
+        The positions reached at fixed commands are differentiated analytically
+        (:meth:`DeltaModel.parameter_jacobian`: the trilateration's derivative
+        by the geometry, and the datum's). Residuals that need an inner solve
+        (the command reaching a height or a target) are differentiated by the
+        implicit-function theorem, with the 3 x 3 derivative of position by
+        command (:meth:`DeltaModel.command_jacobian`). So a Jacobian costs the
+        inner solves of one evaluation (warm-started) and no model evaluation
+        per direction.
         """
         n_g, n_d = len(ug), len(ud)
-        x0 = np.concatenate([ug, ud])
         D = np.eye(n_g + n_d) if directions is None else directions
-        k = D.shape[1]
         model0 = self.model(ug, ud)
-        base = [self._evaluate_group(gi, model0) for gi in range(len(self._groups))]
-        cmds = list(self._warm)
-        dphi = [np.empty((len(pts), 3, k)) for _, pts in self._groups]
-        phi0 = None if central else [self._phi(gi, model0, cmds[gi]) for gi in range(len(self._groups))]
-        for j in range(k):
-            mp = self.model(*np.split(x0 + h * D[:, j], [n_g]))
-            if central:
-                mm = self.model(*np.split(x0 - h * D[:, j], [n_g]))
-            for gi in range(len(self._groups)):
-                fp = self._phi(gi, mp, cmds[gi])
-                fm = self._phi(gi, mm, cmds[gi]) if central else phi0[gi]
-                dphi[gi][:, :, j] = (fp - fm) / (2 * h if central else h)
+        # Scaled variables -> the model's 23 parameters (19 geometric, 4 datum), then the directions.
+        T = np.zeros((_N_GEO + len(DATUM_PARAMETERS), n_g + n_d))
+        T[:_N_GEO, :n_g] = self.B
+        for j, (n, s) in enumerate(zip(self.dnames, self.dscale)):
+            T[_DATUM_COLUMN[n], n_g + j] = s
+        TD = T @ D
         blocks = []
         for gi, ((kind, fixed, height, z), pts) in enumerate(self._groups):
             if fixed:
-                blocks.append(-dphi[gi])
+                blocks.append(-(model0.parameter_jacobian(self._q[gi]) @ TD))
                 continue
-            c = cmds[gi]
-            hc = 1e-4
-            dc = np.empty((len(pts), 3, 3))
-            for a in range(3):
-                e = np.zeros(3)
-                e[a] = hc
-                dc[:, :, a] = (model0.physical_from_command(c + e) - model0.physical_from_command(c - e)) / (2 * hc)
+            # The commands that solve this group's inner problem at this point.
+            self._evaluate_group(gi, model0)
+            c = self._warm[gi]
+            dphi = model0.parameter_jacobian(carriages_from_position(self.nominal, c)) @ TD
             if kind == "forward":
                 # c_z solves phi_z(c) = z: dc_z = -dphi_z / (d phi_z / d c_z).
-                dcz = -dphi[gi][:, 2, :] / dc[:, 2, 2][:, None]
-                blocks.append(-(dphi[gi] + dc[:, :, 2][:, :, None] * dcz[:, None, :]))
+                dc = model0.command_jacobian(c)
+                dcz = -dphi[:, 2, :] / dc[:, 2, 2][:, None]
+                blocks.append(-(dphi + dc[:, :, 2][:, :, None] * dcz[:, None, :]))
             elif height == "physical":
-                out = np.zeros_like(dphi[gi])
-                out[:, :, :] = -np.linalg.solve(dc, dphi[gi])
+                # c solves phi(c) = target: dc = -(dphi/dc)^-1 dphi.
+                out = -(model0.command_jacobian(c, inverse=True) @ dphi)
                 out[:, 2, :] = 0.0
                 blocks.append(out)
             else:
-                out = np.zeros_like(dphi[gi])
-                out[:, :2, :] = -np.linalg.solve(dc[:, :2, :2], dphi[gi][:, :2, :])
+                # c_xy solves phi_xy(c_xy, c_z) = target at fixed c_z: the 2 x 2 block's inverse.
+                dc = model0.command_jacobian(c)
+                a, b, e, f = dc[:, 0, 0], dc[:, 0, 1], dc[:, 1, 0], dc[:, 1, 1]
+                det = a * f - b * e
+                out = np.zeros_like(dphi)
+                out[:, 0, :] = -(f[:, None] * dphi[:, 0, :] - b[:, None] * dphi[:, 1, :]) / det[:, None]
+                out[:, 1, :] = -(a[:, None] * dphi[:, 1, :] - e[:, None] * dphi[:, 0, :]) / det[:, None]
                 blocks.append(out)
-        del base
         rows = [self.weights[o.direction] * blocks[gi][:, "xyz".index(o.direction), :]
                 for o, gi in zip(self.obs, self._group)]
         return np.vstack(rows)
-
-    def _phi(self, gi: int, model: DeltaModel, c) -> np.ndarray:
-        """Positions reached (N, 3) by group ``gi``'s commands (fixed carriages or ``c``)."""
-        if self._groups[gi][0][1]:
-            return model.physical_from_carriages(self._q[gi])
-        return model.physical_from_command(c)
 
 
 def _project_datum(J: np.ndarray, n_g: int) -> np.ndarray:
@@ -962,7 +1027,7 @@ def _fit(problem: _Problem, ug0, ud0, V_keep, loss, f_scale, max_nfev, prior: fl
 
     def jac(x):
         try:
-            J = problem.jacobian(ug0 + V_keep @ x[:k], x[k:], D, h=1e-7, central=False)
+            J = problem.jacobian(ug0 + V_keep @ x[:k], x[k:], D)
         except UnreachableError:
             J = np.zeros((problem.m, k + n_d))
         return np.vstack([J, P])
