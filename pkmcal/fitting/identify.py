@@ -866,6 +866,9 @@ class _Problem:
         self._q = [carriages_from_position(nominal, pts) if k[1] else None for k, pts in self._groups]
         # Solutions of the inner solves, the next evaluation's first guess.
         self._warm = [None] * len(self._groups)
+        # The point of the last complete evaluation and its inner solutions: least_squares asks for the
+        # Jacobian where it has just evaluated the residuals, whose solves need not be repeated.
+        self._solved = (None, None)
 
     def model(self, ug, ud) -> DeltaModel:
         p = self.p0 + self.B @ ug
@@ -908,7 +911,12 @@ class _Problem:
             if gi not in cache:
                 cache[gi] = self._evaluate_group(gi, model)
             out.append(cache[gi][:, "xyz".index(o.direction)] - o.values)
+        self._solved = (self._point_key(ug, ud), list(self._warm))
         return out
+
+    @staticmethod
+    def _point_key(ug, ud) -> bytes:
+        return np.asarray(ug, dtype=float).tobytes() + b"|" + np.asarray(ud, dtype=float).tobytes()
 
     def weighted(self, ug, ud) -> np.ndarray:
         try:
@@ -954,14 +962,20 @@ class _Problem:
         for j, (n, s) in enumerate(zip(self.dnames, self.dscale)):
             T[_DATUM_COLUMN[n], n_g + j] = s
         TD = T @ D
+        key, solved = self._solved
+        if key != self._point_key(ug, ud):
+            solved = None
         blocks = []
         for gi, ((kind, fixed, height, z), pts) in enumerate(self._groups):
             if fixed:
                 blocks.append(-(model0.parameter_jacobian(self._q[gi]) @ TD))
                 continue
             # The commands that solve this group's inner problem at this point.
-            self._evaluate_group(gi, model0)
-            c = self._warm[gi]
+            if solved is None:
+                self._evaluate_group(gi, model0)
+                c = self._warm[gi]
+            else:
+                c = solved[gi]
             dphi = model0.parameter_jacobian(carriages_from_position(self.nominal, c)) @ TD
             if kind == "forward":
                 # c_z solves phi_z(c) = z: dc_z = -dphi_z / (d phi_z / d c_z).
