@@ -5,8 +5,8 @@ input through :func:`gray8`, so an image means the same thing to all of them: a 
 scaled by 1/257 (65535 -> 255, the photometry kept), never stretched to its own range, which
 would make the same scene look different from frame to frame.
 
-:func:`read_image` decodes the greyscale PNGs of a session itself (libdeflate's inflate and a
-compiled unfilter); every other file goes to ``cv2.imdecode``. :func:`encode_png` writes the x-y scan's
+:func:`read_image` decodes the greyscale PNGs of a session itself (ISA-L's inflate and a compiled
+unfilter); every other file goes to ``cv2.imdecode``. :func:`encode_png` writes the x-y scan's
 PNGs so that they decode fast: every row with PNG's Up filter (the one filter whose undoing
 vectorises; libpng's adaptive choice picks Average and Paeth rows, which must be undone pixel
 after pixel) and Huffman-only deflate (sensor noise leaves deflate's matching nothing to find).
@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Callable
 
 import cv2
-import deflate
 import numpy as np
+from isal import isal_zlib
 from numba import njit
 
 __all__ = ["decode_grey_png", "encode_png", "gray8", "read_image"]
@@ -184,10 +184,9 @@ def decode_grey_png(data) -> np.ndarray | None:
 
     The x-y scan stores its images as such PNGs, two per grid point, and decoding them
     with OpenCV (libpng) cost as much as measuring the point. Here the chunks are read
-    in Python, the image data inflated by libdeflate (``deflate``, the zlib format with its
-    Adler-32 check, straight into a buffer of the image's size: 22 % less CPU than ISA-L's
-    inflate on the scan's images, measured 2026-12-21 at load 5), and the rows unfiltered by
-    compiled code (every filter type; Up rows, which :func:`encode_png` writes, vectorise). None
+    in Python, the image data inflated by ISA-L (``isal``, the zlib format with its
+    Adler-32 check) without joining the chunks first, and the rows unfiltered by compiled
+    code (every filter type; Up rows, which :func:`encode_png` writes, vectorise). None
     (for ``cv2.imdecode`` to decide, and to refuse what is damaged) for other formats, a
     colour or palette image, interlacing, a header whose CRC does not match, or data that
     does not inflate to the image's size.
@@ -240,9 +239,14 @@ def decode_grey_png(data) -> np.ndarray | None:
     if not parts:
         return None
     try:
-        # encode_png writes one IDAT chunk; other writers split the stream (libpng: 8 KB chunks).
-        raw = deflate.zlib_decompress(parts[0] if len(parts) == 1 else b"".join(parts), expected)
-    except deflate.DeflateError:
+        if len(parts) == 1:
+            raw = isal_zlib.decompress(parts[0], bufsize=expected)
+        else:
+            inflater = isal_zlib.decompressobj()
+            raw = b"".join([inflater.decompress(p) for p in parts])
+            if not inflater.eof:
+                return None
+    except (isal_zlib.error, ValueError):
         return None
     if len(raw) != expected:
         return None
