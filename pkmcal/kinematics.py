@@ -42,6 +42,7 @@ __all__ = [
     "position_carriage_jacobian",
     "position_parameter_jacobian",
     "inverse_kinematics_jacobian",
+    "position_jacobians",
     "sphere_intersection",
     "trilaterate",
 ]
@@ -555,8 +556,45 @@ def position_parameter_jacobian(geometry: DeltaGeometry, carriages) -> np.ndarra
     True
     """
     q, single = _as_points(carriages, "carriages")
+    p, Jq, J = _forward_jacobians(geometry, q)
+    return J[0] if single else J
+
+
+def position_jacobians(geometry: DeltaGeometry, carriages) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The TCP positions and both derivatives of the forward kinematics, in one pass.
+
+    :func:`position_from_carriages`, :func:`position_carriage_jacobian` and
+    :func:`position_parameter_jacobian` together, sharing the trilateration and the rod vectors'
+    3 x 3 systems (what an identification's Jacobian needs at each point).
+
+    Parameters
+    ----------
+    geometry : DeltaGeometry
+    carriages : (N, 3) array_like
+        Joint coordinates q_k [mm].
+
+    Returns
+    -------
+    position : (N, 3) ndarray
+        TCP positions [mm].
+    d_carriages : (N, 3, 3) ndarray
+        dg/dq [mm/mm].
+    d_parameters : (N, 3, 19) ndarray
+        dg/dtheta in the order of :data:`GEOMETRY_PARAMETER_ORDER` (per mm, deg, unit of scale).
+
+    Raises
+    ------
+    UnreachableError
+        As :func:`position_from_carriages`.
+    """
+    q, _ = _as_points(carriages, "carriages")
+    return _forward_jacobians(geometry, np.atleast_2d(q))
+
+
+def _forward_jacobians(geometry: DeltaGeometry, q: np.ndarray):
+    """(position (N, 3), dg/dq (N, 3, 3), dg/dtheta (N, 3, 19)) at (N, 3) carriages q."""
     c = geometry._arrays()
-    _, _, w = _rig_terms(geometry, q)
+    _, p, w = _rig_terms(geometry, q)
     n = len(q)
     th = np.radians(geometry.tower_angles)
     radial = np.stack([np.cos(th), np.sin(th), np.zeros(3)], axis=1)
@@ -577,15 +615,17 @@ def position_parameter_jacobian(geometry: DeltaGeometry, carriages) -> np.ndarra
     a = c["s"] * q + c["o"]                                                  # (N, 3) travel along the towers
     wu = np.einsum("nkj,kj->nk", w, u)
     # b[n, i, m] = w_i . dC_i/dm - L_i dL_i/dm: tower i's constraint change by parameter m.
-    b = np.zeros((n, 3, 19))
-    b[:, :, 0] = np.einsum("nkj,kj->nk", w, radial)
+    # Columns 3..21: the parameters; columns 0..2: the carriages (w_i . dp = s_i (w_i . u_i) dq_i).
+    b = np.zeros((n, 3, 22))
     towers = np.arange(3)
-    b[:, towers, 1 + towers] = wu
-    b[:, towers, 4 + towers] = (np.einsum("nkj,kj->nk", w, geometry.tower_radius * deg * tangential)
+    b[:, towers, towers] = c["s"] * wu
+    b[:, :, 3] = np.einsum("nkj,kj->nk", w, radial)
+    b[:, towers, 4 + towers] = wu
+    b[:, towers, 7 + towers] = (np.einsum("nkj,kj->nk", w, geometry.tower_radius * deg * tangential)
                                 + a * np.einsum("nkj,kj->nk", w, du_th))
-    b[:, towers, 7 + towers] = -c["L"]
-    b[:, towers, 10 + towers] = a * np.einsum("nkj,kj->nk", w, du_a)
-    b[:, towers, 13 + towers] = a * np.einsum("nkj,kj->nk", w, du_b)
-    b[:, towers, 16 + towers] = q * wu
+    b[:, towers, 10 + towers] = -c["L"]
+    b[:, towers, 13 + towers] = a * np.einsum("nkj,kj->nk", w, du_a)
+    b[:, towers, 16 + towers] = a * np.einsum("nkj,kj->nk", w, du_b)
+    b[:, towers, 19 + towers] = q * wu
     J = _solve3(w, b)
-    return J[0] if single else J
+    return p + c["tool"], J[:, :, :3], J[:, :, 3:]
