@@ -64,7 +64,7 @@ from scipy.optimize import least_squares
 from pkmcal.common.inversion import fixed_point_inverse
 from pkmcal.errormap import ErrorMap
 from pkmcal.kinematics import (DeltaGeometry, UnreachableError, carriages_from_position, inverse_kinematics_jacobian,
-                               position_carriage_jacobian, position_from_carriages, position_parameter_jacobian)
+                               position_carriage_jacobian, position_from_carriages, position_jacobians)
 
 __all__ = ["FAMILIES", "DATUM_PARAMETERS", "PRESETS", "GEOMETRY_NAMES", "DeltaModel", "Degeneracy",
            "IdentificationResult", "Observation", "identify_geometry", "identify_observations",
@@ -250,21 +250,8 @@ class DeltaModel:
             Carriages the geometry cannot reach.
         """
         q = np.atleast_2d(np.asarray(carriages, dtype=float))
-        G = position_parameter_jacobian(self.geometry, q)
-        p = position_from_carriages(self.geometry, q)
-        phi = math.radians(self.datum["xy_rotation"])
-        cs, sn = math.cos(phi), math.sin(phi)
-        J = np.zeros((len(q), 3, _N_GEO + len(DATUM_PARAMETERS)))
-        J[:, 0, :_N_GEO] = cs * G[:, 0] - sn * G[:, 1]
-        J[:, 1, :_N_GEO] = sn * G[:, 0] + cs * G[:, 1]
-        J[:, 2, :_N_GEO] = G[:, 2]
-        for name, col in _DATUM_COLUMN.items():
-            if name == "xy_rotation":
-                J[:, 0, col] = -math.radians(1.0) * (sn * p[:, 0] + cs * p[:, 1])
-                J[:, 1, col] = math.radians(1.0) * (cs * p[:, 0] - sn * p[:, 1])
-            else:
-                J[:, "xyz".index(name[0]), col] = 1.0
-        return J
+        p, _, G = position_jacobians(self.geometry, q)
+        return _model_jacobian(G, p, self.datum)
 
     def command_jacobian(self, commands, inverse: bool = False) -> np.ndarray:
         """Derivative of :meth:`physical_from_command` by the command: (N, 3, 3) [mm/mm], analytic.
@@ -449,6 +436,24 @@ def geometry_from_dict(d, where: str) -> DeltaGeometry:
         raise ValueError(f"{where}: not a DeltaGeometry ({exc}); fields are those of DeltaGeometry.to_dict()") from None
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
+
+
+def _model_jacobian(G: np.ndarray, p: np.ndarray, datum: dict) -> np.ndarray:
+    """(N, 3, 23) derivative of the datum-applied positions by the 19 geometry and 4 datum parameters,
+    from dg/dtheta ``G`` (N, 3, 19) and the positions ``p`` (N, 3) before the datum [mm]."""
+    phi = math.radians(datum["xy_rotation"])
+    cs, sn = math.cos(phi), math.sin(phi)
+    J = np.zeros((len(p), 3, _N_GEO + len(DATUM_PARAMETERS)))
+    J[:, 0, :_N_GEO] = cs * G[:, 0] - sn * G[:, 1]
+    J[:, 1, :_N_GEO] = sn * G[:, 0] + cs * G[:, 1]
+    J[:, 2, :_N_GEO] = G[:, 2]
+    for name, col in _DATUM_COLUMN.items():
+        if name == "xy_rotation":
+            J[:, 0, col] = -math.radians(1.0) * (sn * p[:, 0] + cs * p[:, 1])
+            J[:, 1, col] = math.radians(1.0) * (cs * p[:, 0] - sn * p[:, 1])
+        else:
+            J[:, "xyz".index(name[0]), col] = 1.0
+    return J
 
 
 def _apply_datum(p: np.ndarray, datum: dict) -> np.ndarray:
@@ -976,10 +981,16 @@ class _Problem:
                 c = self._warm[gi]
             else:
                 c = solved[gi]
-            dphi = model0.parameter_jacobian(carriages_from_position(self.nominal, c)) @ TD
+            q = carriages_from_position(self.nominal, c)
+            p, Jq, G = position_jacobians(model0.geometry, q)
+            dphi = _model_jacobian(G, p, model0.datum) @ TD
             if kind == "forward":
-                # c_z solves phi_z(c) = z: dc_z = -dphi_z / (d phi_z / d c_z).
-                dc = model0.command_jacobian(c)
+                # c_z solves phi_z(c) = z: dc_z = -dphi_z / (d phi_z / d c_z); dphi/dc = R (dg/dq) (dh/dr).
+                dc = Jq @ inverse_kinematics_jacobian(self.nominal, c)
+                if model0.datum["xy_rotation"]:
+                    phi = math.radians(model0.datum["xy_rotation"])
+                    dc[:, 0], dc[:, 1] = (math.cos(phi) * dc[:, 0] - math.sin(phi) * dc[:, 1],
+                                          math.sin(phi) * dc[:, 0] + math.cos(phi) * dc[:, 1])
                 dcz = -dphi[:, 2, :] / dc[:, 2, 2][:, None]
                 blocks.append(-(dphi + dc[:, :, 2][:, :, None] * dcz[:, None, :]))
             elif height == "physical":

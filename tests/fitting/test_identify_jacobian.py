@@ -13,7 +13,7 @@ import pytest
 from pkmcal.fitting.identify import DATUM_PARAMETERS, GEOMETRY_NAMES, DeltaModel, geometry_from_vector, geometry_vector
 from pkmcal.kinematics import (GEOMETRY_PARAMETER_ORDER, DeltaGeometry, UnreachableError, carriages_from_position,
                                inverse_kinematics_jacobian, position_carriage_jacobian, position_from_carriages,
-                               position_parameter_jacobian)
+                               position_jacobians, position_parameter_jacobian)
 
 NOMINAL = DeltaGeometry(tool_offset=(0.5, 1.0, -2.0))
 
@@ -69,6 +69,10 @@ def test_carriage_and_inverse_kinematics_jacobians():
     # dh/dr is the inverse of dg/dq at the same point.
     Jh = inverse_kinematics_jacobian(g, r)
     assert np.abs(Jh @ J - np.eye(3)).max() < 1e-12
+    # The one-pass form gives the same three things.
+    p, Jq, Jp = position_jacobians(g, q)
+    assert np.abs(p - r).max() < 1e-9
+    assert np.array_equal(Jq, J) and np.array_equal(Jp, position_parameter_jacobian(g, q))
 
 
 def test_delta_model_jacobians_with_a_datum():
