@@ -536,7 +536,10 @@ def _edge_directions_kernel(img, pts, radius, out):
     if n_good < 3:
         return False
     dirs = np.empty(2)
-    if not _two_directions_kernel(ang[:n_ang], np.ones(n_ang), 20.0, dirs):
+    ones = np.empty(n_ang)
+    for k in range(n_ang):
+        ones[k] = 1.0
+    if not _two_directions_kernel(ang[:n_ang], ones, 20.0, dirs):
         return False
     for r in range(2):
         out[r, 0] = np.cos(dirs[r])
@@ -548,7 +551,9 @@ def _edge_directions_kernel(img, pts, radius, out):
 def _nn_distances(pts):
     """(N,) distance of each point of (N, 2) ``pts`` to its nearest other point [px] (inf alone)."""
     n = pts.shape[0]
-    nn = np.full(n, np.inf)
+    nn = np.empty(n)
+    for i in range(n):
+        nn[i] = np.inf
     for i in range(n):
         for j in range(n):
             if j != i:
@@ -560,7 +565,7 @@ def _nn_distances(pts):
 
 @njit(cache=True, nogil=True)
 def _median_nn_kernel(pts):
-    return np.median(_nn_distances(pts))
+    return _median(_nn_distances(pts))
 
 
 def _median_spacing(pts: np.ndarray) -> float:
@@ -577,7 +582,7 @@ def _lattice_steps_kernel(pts, directions, steps):
     returns the shorter step's length [px], or -1 where fewer than two corners have a neighbour
     along a direction."""
     n = pts.shape[0]
-    s = np.median(_nn_distances(pts))
+    s = _median(_nn_distances(pts))
     lengths = np.empty(n)
     for a in range(2):
         d0 = directions[a, 0]
@@ -598,7 +603,7 @@ def _lattice_steps_kernel(pts, directions, steps):
                 n_len += 1
         if n_len < 2:
             return -1.0
-        step = np.median(lengths[:n_len])
+        step = _median(lengths[:n_len])
         steps[a, 0] = step * d0
         steps[a, 1] = step * d1
     return min(np.hypot(steps[0, 0], steps[0, 1]), np.hypot(steps[1, 0], steps[1, 1]))
@@ -700,13 +705,12 @@ def _fit_h(labels: np.ndarray, px: np.ndarray) -> np.ndarray | None:
     H = np.empty((3, 3))
     src = np.ascontiguousarray(labels, dtype=np.float64).reshape(-1, 2)
     dst = np.ascontiguousarray(px, dtype=np.float64).reshape(-1, 2)
-    return H if _fit_h_kernel(src, dst, H) else None
+    return H if _fit_h_kernel(src, dst, len(src), H) else None
 
 
 @njit(cache=True, nogil=True)
-def _dlt_normaliser(p):
-    """Hartley's similarity for (N, 2) points: centroid to 0, mean distance sqrt(2)."""
-    n = p.shape[0]
+def _dlt_normaliser(p, n):
+    """Hartley's similarity for the first ``n`` of (N, 2) points: centroid to 0, mean distance sqrt(2)."""
     cx = 0.0
     cy = 0.0
     for k in range(n):
@@ -729,9 +733,9 @@ def _dlt_normaliser(p):
 
 
 @njit(cache=True, nogil=True)
-def _fit_h_kernel(src, dst, H):
-    """Normalised DLT of :func:`_fit_h` into H; False where it returns None."""
-    n = src.shape[0]
+def _fit_h_kernel(src, dst, n, H):
+    """Normalised DLT of :func:`_fit_h` on the first ``n`` rows of ``src`` and ``dst`` into H;
+    False where it returns None."""
     mx = 0.0
     my = 0.0
     for k in range(n):
@@ -750,8 +754,8 @@ def _fit_h_kernel(src, dst, H):
         c11 += dy * dy
     if c00 * c11 - c01 * c01 <= 1e-9 * max(c00 + c11, 1e-12) ** 2:
         return False                     # all on one line
-    Ts = _dlt_normaliser(src)
-    Td = _dlt_normaliser(dst)
+    Ts = _dlt_normaliser(src, n)
+    Td = _dlt_normaliser(dst, n)
     A = np.zeros((2 * n, 9))
     for k in range(n):
         ax = Ts[0, 0] * src[k, 0] + Ts[0, 2]
@@ -770,25 +774,210 @@ def _fit_h_kernel(src, dst, H):
         A[2 * k + 1, 6] = -by * ax
         A[2 * k + 1, 7] = -by * ay
         A[2 * k + 1, 8] = -by
-    # With 4 points A is 8 x 9 and the solution is the 9th right singular vector, which only the
-    # full decomposition holds; from 5 points on the thin one has it too (the same vector, to the
-    # bit) without the (2N x 2N) left factor, whose cost grows as N^3 (15 ms for 60 corners).
-    _, sv, vt = np.linalg.svd(A, full_matrices=n < 5)
-    if sv[7] < 1e-9 * sv[0]:
+    # The solution is the right singular vector of A's smallest singular value; a second one
+    # near zero means the points do not determine H.
+    h = np.empty(9)
+    second, largest = _null_vector(A, h)
+    if not second >= 1e-9 * largest:
         return False
-    Hn = vt[8].copy().reshape(3, 3)
-    Hd = np.linalg.inv(Td) @ Hn @ Ts
+    # H = Td^-1 Hn Ts, with Td^-1 of the similarity Td written out
+    ts = Ts[0, 0]
+    td = Td[0, 0]
+    Hd = np.empty((3, 3))
+    for i in range(3):
+        r0 = h[3 * i] * ts
+        r1 = h[3 * i + 1] * ts
+        r2 = h[3 * i] * Ts[0, 2] + h[3 * i + 1] * Ts[1, 2] + h[3 * i + 2]
+        Hd[i, 0] = r0
+        Hd[i, 1] = r1
+        Hd[i, 2] = r2
+    for j in range(3):
+        Hd[0, j] = (Hd[0, j] - Td[0, 2] * Hd[2, j]) / td
+        Hd[1, j] = (Hd[1, j] - Td[1, 2] * Hd[2, j]) / td
     for i in range(3):
         for j in range(3):
             if not np.isfinite(Hd[i, j]):
                 return False
     if abs(Hd[2, 2]) < 1e-15:
         return False
-    Hd = Hd / Hd[2, 2]
-    if abs(np.linalg.det(Hd)) < 1e-12:
+    h22 = Hd[2, 2]
+    for i in range(3):
+        for j in range(3):
+            Hd[i, j] /= h22
+    det = (Hd[0, 0] * (Hd[1, 1] * Hd[2, 2] - Hd[1, 2] * Hd[2, 1]) - Hd[0, 1] * (Hd[1, 0] * Hd[2, 2] - Hd[1, 2] * Hd[2, 0])
+           + Hd[0, 2] * (Hd[1, 0] * Hd[2, 1] - Hd[1, 1] * Hd[2, 0]))
+    if abs(det) < 1e-12:
         return False
-    H[:, :] = Hd
+    for i in range(3):
+        for j in range(3):
+            H[i, j] = Hd[i, j]
     return True
+
+
+@njit(cache=True, nogil=True)
+def _null_vector(A, out):
+    """The right singular vector of (m, 9) ``A`` (m >= 8) for its smallest singular value, into
+    ``out`` (9,); returns (second smallest, largest) singular value.
+
+    Householder QR first (the 9 x 9 triangle has A's singular values and right singular
+    vectors), then one-sided Jacobi (Hestenes) on the triangle: accurate like LAPACK's SVD, and
+    a few lines that compile in a fraction of a second where numba's LAPACK bindings took
+    seconds.
+    """
+    m = A.shape[0]
+    R = A.copy()
+    v = np.empty(m)
+    for j in range(min(9, m)):
+        norm = 0.0
+        for i in range(j, m):
+            norm += R[i, j] * R[i, j]
+        norm = np.sqrt(norm)
+        if norm == 0.0:
+            continue
+        alpha = -norm if R[j, j] > 0 else norm
+        vn = 0.0
+        for i in range(j, m):
+            v[i] = R[i, j]
+        v[j] -= alpha
+        for i in range(j, m):
+            vn += v[i] * v[i]
+        if vn == 0.0:
+            continue
+        for k in range(j, 9):
+            d = 0.0
+            for i in range(j, m):
+                d += v[i] * R[i, k]
+            d *= 2.0 / vn
+            for i in range(j, m):
+                R[i, k] -= d * v[i]
+    U = np.zeros((9, 9))
+    for i in range(min(9, m)):
+        for k in range(i, 9):
+            U[i, k] = R[i, k]
+    V = np.zeros((9, 9))
+    for i in range(9):
+        V[i, i] = 1.0
+    for _ in range(60):
+        rotated = False
+        for p in range(8):
+            for q in range(p + 1, 9):
+                a = 0.0
+                b = 0.0
+                g = 0.0
+                for i in range(9):
+                    a += U[i, p] * U[i, p]
+                    b += U[i, q] * U[i, q]
+                    g += U[i, p] * U[i, q]
+                if g == 0.0 or abs(g) <= 1e-15 * np.sqrt(a * b):
+                    continue
+                rotated = True
+                zeta = (b - a) / (2.0 * g)
+                t = (1.0 if zeta >= 0 else -1.0) / (abs(zeta) + np.hypot(1.0, zeta))
+                c = 1.0 / np.hypot(1.0, t)
+                s = c * t
+                for i in range(9):
+                    up = U[i, p]
+                    uq = U[i, q]
+                    U[i, p] = c * up - s * uq
+                    U[i, q] = s * up + c * uq
+                    vp = V[i, p]
+                    vq = V[i, q]
+                    V[i, p] = c * vp - s * vq
+                    V[i, q] = s * vp + c * vq
+        if not rotated:
+            break
+    sv = np.empty(9)
+    for k in range(9):
+        t = 0.0
+        for i in range(9):
+            t += U[i, k] * U[i, k]
+        sv[k] = np.sqrt(t)
+    k0 = 0
+    for k in range(9):
+        if sv[k] < sv[k0]:
+            k0 = k
+    second = np.inf
+    largest = 0.0
+    for k in range(9):
+        largest = max(largest, sv[k])
+        if k != k0:
+            second = min(second, sv[k])
+    for i in range(9):
+        out[i] = V[i, k0]
+    return second, largest
+
+
+@njit(cache=True, nogil=True)
+def _copy3(src, dst):
+    """Copy a 3 x 3 matrix element by element (numba compiles slice assignment slowly)."""
+    for i in range(3):
+        for j in range(3):
+            dst[i, j] = src[i, j]
+
+
+@njit(cache=True, nogil=True)
+def _inv3(M, out):
+    """Inverse of the 3 x 3 ``M`` into ``out`` (the adjugate over the determinant); returns the
+    determinant (the inverse is not written where it is 0)."""
+    c00 = M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]
+    c01 = M[1, 2] * M[2, 0] - M[1, 0] * M[2, 2]
+    c02 = M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]
+    det = M[0, 0] * c00 + M[0, 1] * c01 + M[0, 2] * c02
+    if det == 0.0:
+        return det
+    out[0, 0] = c00 / det
+    out[1, 0] = c01 / det
+    out[2, 0] = c02 / det
+    out[0, 1] = (M[0, 2] * M[2, 1] - M[0, 1] * M[2, 2]) / det
+    out[1, 1] = (M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]) / det
+    out[2, 1] = (M[0, 1] * M[2, 0] - M[0, 0] * M[2, 1]) / det
+    out[0, 2] = (M[0, 1] * M[1, 2] - M[0, 2] * M[1, 1]) / det
+    out[1, 2] = (M[0, 2] * M[1, 0] - M[0, 0] * M[1, 2]) / det
+    out[2, 2] = (M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]) / det
+    return det
+
+
+@njit(cache=True, nogil=True)
+def _median(a):
+    """Median of a non-empty 1-D float array, as ``np.median`` (the mean of the two middle values
+    for an even length).
+
+    Wirth's selection on a copy. The kernels here use plain loops rather than numba's
+    ``np.median``, ``np.sort`` or array reductions, which take it a second or more each to
+    compile (the first call after a clean checkout compiles every kernel).
+    """
+    n = a.shape[0]
+    b = np.empty(n)
+    for i in range(n):
+        b[i] = a[i]
+    k = n // 2
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        x = b[k]
+        i = lo
+        j = hi
+        while i <= j:
+            while b[i] < x:
+                i += 1
+            while x < b[j]:
+                j -= 1
+            if i <= j:
+                t = b[i]
+                b[i] = b[j]
+                b[j] = t
+                i += 1
+                j -= 1
+        if j < k:
+            lo = i
+        if k < i:
+            hi = j
+    if n % 2:
+        return b[k]
+    lower = b[0]                         # b[:k] holds the k smallest: the largest of them
+    for q in range(1, k):
+        lower = max(lower, b[q])
+    return (lower + b[k]) / 2.0
 
 
 @njit(cache=True, nogil=True)
@@ -799,47 +988,33 @@ def _h_map(H, x, y):
 
 
 @njit(cache=True, nogil=True)
-def _fit_h_subset(lab, pts, sel, H):
-    """:func:`_fit_h` on the rows of ``lab`` (N, 2) int and ``pts`` (N, 2) [px] where ``sel``; into H."""
+def _gather_selected(lab, pts, sel, src, dst):
+    """The rows of ``lab`` (N, 2) int and ``pts`` (N, 2) [px] where ``sel``, into the first rows of
+    ``src`` (as float) and ``dst``; returns how many."""
     m = 0
     for k in range(sel.shape[0]):
         if sel[k]:
+            src[m, 0] = lab[k, 0]
+            src[m, 1] = lab[k, 1]
+            dst[m, 0] = pts[k, 0]
+            dst[m, 1] = pts[k, 1]
             m += 1
-    if m < 4:
-        return False
-    src = np.empty((m, 2))
-    dst = np.empty((m, 2))
-    q = 0
-    for k in range(sel.shape[0]):
-        if sel[k]:
-            src[q, 0] = lab[k, 0]
-            src[q, 1] = lab[k, 1]
-            dst[q, 0] = pts[k, 0]
-            dst[q, 1] = pts[k, 1]
-            q += 1
-    return _fit_h_kernel(src, dst, H)
+    return m
 
 
 @njit(cache=True, nogil=True)
-def _fit_h_memo(lab, pts, sel, H, memo_sel, memo_lab, memo):
-    """:func:`_fit_h_subset`, skipped when the selection and its labels are those of the previous
-    call (``memo_sel``, ``memo_lab``; ``memo[0]``: a previous call exists, ``memo[1]``: it
-    succeeded), whose H is then still in ``H``: the labelling often refits the very same set."""
+def _selection_changed(sel, lab, memo_sel, memo_lab):
+    """Whether ``sel`` or the labels it selects differ from ``memo_sel`` and theirs, which then
+    become them: the labelling often refits the very same set, whose H it has just fitted."""
     n = sel.shape[0]
-    if memo[0]:
-        same = True
-        for k in range(n):
-            if sel[k] != memo_sel[k] or (sel[k] and (lab[k, 0] != memo_lab[k, 0] or lab[k, 1] != memo_lab[k, 1])):
-                same = False
-                break
-        if same:
-            return memo[1]
-    ok = _fit_h_subset(lab, pts, sel, H)
-    memo[0] = True
-    memo[1] = ok
-    memo_sel[:] = sel
-    memo_lab[:, :] = lab
-    return ok
+    changed = False
+    for k in range(n):
+        if sel[k] != memo_sel[k] or (sel[k] and (lab[k, 0] != memo_lab[k, 0] or lab[k, 1] != memo_lab[k, 1])):
+            changed = True
+        memo_sel[k] = sel[k]
+        memo_lab[k, 0] = lab[k, 0]
+        memo_lab[k, 1] = lab[k, 1]
+    return changed
 
 
 @njit(cache=True, nogil=True)
@@ -867,9 +1042,21 @@ def _label_kernel(pts, e_u, e_v, s, tol, lab, ok, H):
     M[1, 0] = e_u[1]
     M[0, 1] = e_v[0]
     M[1, 1] = e_v[1]
-    Mi = np.linalg.inv(M)
-    cx = np.median(pts[:, 0].copy())
-    cy = np.median(pts[:, 1].copy())
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    if not abs(det) > 1e-12 * (M[0, 0] ** 2 + M[0, 1] ** 2 + M[1, 0] ** 2 + M[1, 1] ** 2):
+        return 1                         # parallel steps: no lattice
+    Mi = np.empty((2, 2))
+    Mi[0, 0] = M[1, 1] / det
+    Mi[0, 1] = -M[0, 1] / det
+    Mi[1, 0] = -M[1, 0] / det
+    Mi[1, 1] = M[0, 0] / det
+    col = np.empty(n)
+    for k in range(n):
+        col[k] = pts[k, 0]
+    cx = _median(col)
+    for k in range(n):
+        col[k] = pts[k, 1]
+    cy = _median(col)
     i0 = 0
     best = np.inf
     for k in range(n):
@@ -893,24 +1080,36 @@ def _label_kernel(pts, e_u, e_v, s, tol, lab, ok, H):
         # Mild perspective: the local lattice steps label the whole view at once.
         for k in range(n):
             ok[k] = resid[k] < 0.2
-        radii = np.array([10**6])
+        radii = (10**6, 0, 0, 0)
+        n_radii = 1
     else:
         # Grow the labelled set: a homography fitted on the corners next to the
         # centre extrapolates well over a few squares, and each refit reaches further.
         for k in range(n):
             ok[k] = resid[k] < 0.3 and max(abs(lab[k, 0]), abs(lab[k, 1])) <= 1
-        radii = np.array([2, 4, 8, 10**6])
+        radii = (2, 4, 8, 10**6)
+        n_radii = 4
     have_h = False
     Hn = np.empty((3, 3))
+    src = np.empty((n, 2))
+    dst = np.empty((n, 2))
+    # the last fit's set, labels and outcome: refitting the same set gives the same H (still in Hn)
     memo_sel = np.zeros(n, np.bool_)
     memo_lab = np.empty((n, 2), np.int64)
-    memo = np.zeros(2, np.bool_)
+    memo_used = False
+    memo_ok = False
     grow_tol = max(tol * 3, 0.08 * s)
-    for radius in radii:
-        if _fit_h_memo(lab, pts, ok, Hn, memo_sel, memo_lab, memo):
-            H[:, :] = Hn
+    for r in range(n_radii):
+        radius = radii[r]
+        if _selection_changed(ok, lab, memo_sel, memo_lab) or not memo_used:
+            m = _gather_selected(lab, pts, ok, src, dst)
+            memo_ok = m >= 4 and _fit_h_kernel(src, dst, m, Hn)
+            memo_used = True
+        if memo_ok:
+            _copy3(Hn, H)
             have_h = True
-            Hi = np.linalg.inv(H)
+            Hi = np.empty((3, 3))
+            _inv3(H, Hi)
             for k in range(n):
                 labf[k, 0], labf[k, 1] = _h_map(Hi, pts[k, 0], pts[k, 1])
         else:
@@ -937,7 +1136,7 @@ def _label_kernel(pts, e_u, e_v, s, tol, lab, ok, H):
         return 1
     err = np.empty(n)
     good = np.empty(n, np.bool_)
-    seen = np.empty((n, 2), np.int64)
+    keep = np.empty(n, np.bool_)
     for it in range(3):
         same = True
         for k in range(n):
@@ -947,22 +1146,26 @@ def _label_kernel(pts, e_u, e_v, s, tol, lab, ok, H):
             same = same and good[k] == ok[k]
         if it > 0 and same:
             break
-        # Two candidates on one label: keep the one that fits best.
-        n_seen = 0
-        for k in np.argsort(err):
+        # Two candidates on one label: keep the one that fits best (the first of equals).
+        for k in range(n):
+            keep[k] = good[k]
             if good[k]:
-                for q in range(n_seen):
-                    if seen[q, 0] == lab[k, 0] and seen[q, 1] == lab[k, 1]:
-                        good[k] = False
+                for j in range(n):
+                    if (good[j] and j != k and lab[j, 0] == lab[k, 0] and lab[j, 1] == lab[k, 1]
+                            and (err[j] < err[k] or (err[j] == err[k] and j < k))):
+                        keep[k] = False
                         break
-                if good[k]:
-                    seen[n_seen, 0] = lab[k, 0]
-                    seen[n_seen, 1] = lab[k, 1]
-                    n_seen += 1
-        if not _fit_h_memo(lab, pts, good, Hn, memo_sel, memo_lab, memo):
+        for k in range(n):
+            good[k] = keep[k]
+        if _selection_changed(good, lab, memo_sel, memo_lab) or not memo_used:
+            m = _gather_selected(lab, pts, good, src, dst)
+            memo_ok = m >= 4 and _fit_h_kernel(src, dst, m, Hn)
+            memo_used = True
+        if not memo_ok:
             break
-        H[:, :] = Hn
-        ok[:] = good
+        _copy3(Hn, H)
+        for k in range(n):
+            ok[k] = good[k]
     n_ok = 0
     for k in range(n):
         if ok[k]:
@@ -1041,7 +1244,15 @@ def _cell_contrast(img, H, ci, cj):
 @njit(cache=True, nogil=True)
 def _label_table(labels):
     """(max i + 1, max j + 1) int array: the index of the corner with each label (>= 0), -1 where none."""
-    table = np.full((labels[:, 0].max() + 1, labels[:, 1].max() + 1), -1, np.int64)
+    ni = 0
+    nj = 0
+    for k in range(labels.shape[0]):
+        ni = max(ni, labels[k, 0] + 1)
+        nj = max(nj, labels[k, 1] + 1)
+    table = np.empty((ni, nj), np.int64)
+    for i in range(ni):
+        for j in range(nj):
+            table[i, j] = -1
     for k in range(labels.shape[0]):
         table[labels[k, 0], labels[k, 1]] = k
     return table
@@ -1072,7 +1283,7 @@ def _label_checks_kernel(img, px, labels, H, directions, has_directions, contras
     for c in range(n_cells):
         if abs(devs[c]) > 0.2 * contrast:
             votes += _sgn(devs[c] * pars[c])
-    sign = _sgn(votes)
+    sign = _sgn(np.float64(votes))
     n_agree = 0
     n_wrong = 0
     for c in range(n_cells):
@@ -1086,7 +1297,9 @@ def _label_checks_kernel(img, px, labels, H, directions, has_directions, contras
     out[1] = n_agree
     out[2] = n_wrong
     out[3] = sign
-    out[4] = np.median(np.abs(devs[:n_cells])) if n_cells else np.nan
+    for c in range(n_cells):
+        pars[c] = abs(devs[c])          # pars is no longer needed
+    out[4] = _median(pars[:n_cells]) if n_cells else np.nan
     n = labels.shape[0]
     if has_directions and n:
         c0 = 0.0
@@ -1232,50 +1445,43 @@ def _missing_kernel(img, labels, H, border, sign, contrast):
 
 @njit(cache=True, nogil=True)
 def _finish_front_kernel(img, pts_all, dedupe_tol, border, axes):
-    """:func:`_finish` up to the labels, in one compiled call.
+    """:func:`_finish` up to the lattice steps, in one compiled call.
 
     Merges candidates closer than ``dedupe_tol`` [px] (none when 0), drops those within
     ``border`` [px] of the image edge, finds the edge directions and, when there are at least 4
-    corners, directions and an unambiguous lattice, labels them. Returns (status, pts (N, 2) [px]
-    kept, number after the merge, directions (2, 2), found, index (K,) of the labelled corners in
-    pts, their labels (K, 2) from 0, H (3, 3) labels -> px, s [px]): what :func:`_label_lattice`
-    returns when status is 0; anything else leaves the corners to :func:`_label_lattice`, which
-    labels them without directions or raises the failure.
+    corners and directions, the lattice steps e_u, e_v. Returns (pts (N, 2) [px] kept, number
+    after the merge, directions (2, 2), found, ready, steps (2, 2) rows e_u, e_v [px], s [px]);
+    ready: the steps are there and unambiguous, so :func:`_label_kernel` can label at once;
+    otherwise :func:`_label_lattice` labels without directions or raises the failure.
     """
     h, w = img.shape
-    if dedupe_tol > 0 and pts_all.shape[0] >= 2:
-        pts_all = pts_all[_dedupe_kernel(pts_all, dedupe_tol)]
-    n_merged = pts_all.shape[0]
-    pts = pts_all[_inside_kernel(pts_all, border, w - 1 - border, border, h - 1 - border)]
-    n = pts.shape[0]
+    n_all = pts_all.shape[0]
+    keep = _dedupe_kernel(pts_all, dedupe_tol if n_all >= 2 else 0.0)
+    inside = _inside_kernel(pts_all, border, w - 1 - border, border, h - 1 - border)
+    n_merged = 0
+    n = 0
+    for k in range(n_all):
+        n_merged += keep[k]
+        n += keep[k] and inside[k]
+    pts = np.empty((n, 2))
+    q = 0
+    for k in range(n_all):
+        if keep[k] and inside[k]:
+            pts[q, 0] = pts_all[k, 0]
+            pts[q, 1] = pts_all[k, 1]
+            q += 1
     dirs = np.zeros((2, 2))
     found = False
     if n >= 3:
-        found = _edge_directions_kernel(img, pts, 0.3 * np.median(_nn_distances(pts)), dirs)
-    lab = np.empty((n, 2), np.int64)
-    ok = np.zeros(n, np.bool_)
-    H = np.empty((3, 3))
+        found = _edge_directions_kernel(img, pts, 0.3 * _median(_nn_distances(pts)), dirs)
+    e = np.zeros((2, 2))
     s = -1.0
-    status = -1
+    ready = False
     if n >= 4 and found:
         steps = np.empty((2, 2))
-        e = np.empty((2, 2))
         s = _lattice_steps_kernel(pts, dirs, steps)
-        if s >= 0 and _orient_steps(steps[0], steps[1], axes, e) >= 4.0:
-            status = _label_kernel(pts, e[0], e[1], s, max(2.0, 0.03 * s), lab, ok, H)
-    # the kept corners, their labels from 0 and H for those (as _kept_labels)
-    idx = np.flatnonzero(ok)
-    labels = np.empty((len(idx), 2), np.int64)
-    if status == 0:
-        for c in range(2):
-            shift = lab[idx[0], c]
-            for k in idx:
-                shift = min(shift, lab[k, c])
-            for q in range(len(idx)):
-                labels[q, c] = lab[idx[q], c] - shift
-            for r in range(3):
-                H[r, 2] += H[r, c] * shift
-    return status, pts, n_merged, dirs, found, idx, labels, H, s
+        ready = s >= 0 and _orient_steps(steps[0], steps[1], axes, e) >= 4.0
+    return pts, n_merged, dirs, found, ready, e, s
 
 
 @njit(cache=True, nogil=True)
@@ -1380,10 +1586,20 @@ def _finish(gray, pts, axes, border, detector, lines, quality, n_candidates, con
         lo, hi = _contrast(np.ascontiguousarray(gray[::4, ::4]) if min(h, w) >= 128 else gray)
         contrast = hi - lo
     contrast = max(float(contrast), 1.0)
-    status, pts, n_merged, dirs, found, idx, labels, H, s = _finish_front_kernel(
+    pts, n_merged, dirs, found, ready, e, s = _finish_front_kernel(
         gray, np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2)), float(dedupe_tol),
         float(border), np.ascontiguousarray(axes, dtype=np.float64))
-    if status != 0:
+    status = -1
+    if ready:
+        n = len(pts)
+        lab = np.empty((n, 2), dtype=np.int64)
+        ok = np.zeros(n, dtype=bool)
+        H = np.empty((3, 3))
+        status = _label_kernel(pts, e[0], e[1], s, max(2.0, 0.03 * s), lab, ok, H)
+    if status == 0:
+        idx = np.flatnonzero(ok)
+        labels, H = _kept_labels(lab, idx, H)
+    else:
         idx, labels, H, s = _label_lattice(pts, axes, directions=dirs if found else None)
     px = pts[idx]
     out = np.zeros(17)
@@ -1672,7 +1888,7 @@ def _candidates_kernel(f, ixx, iyy, ixy, denom, contrast, step):
     """
     cs, rmax = _saddle_kernel(ixx, iyy, ixy, denom)
     n = cs.shape[0]
-    s_small = np.median(_nn_distances(cs)) if n >= 2 else 12.0
+    s_small = _median(_nn_distances(cs)) if n >= 2 else 12.0
     score = _x_junction_kernel(f, cs, max(2.0, 0.25 * s_small), contrast)
     out = np.empty((n, 2))
     m = 0
@@ -1705,7 +1921,8 @@ def _saddle_kernel(ixx, iyy, ixy, denom):
     thr_abs = np.float32(0.004)
     thr_rel = np.float32(0.1 * max(rmax, 1e-12))
     half = np.float32(0.5)
-    out = np.empty((max(h * w // 9, 16), 2))
+    # at most one candidate per pixel (a growable buffer cost numba seconds to compile)
+    out = np.empty((h * w, 2))
     n = 0
     for y in range(1, h - 1):
         for x in range(1, w - 1):
@@ -1722,10 +1939,6 @@ def _saddle_kernel(ixx, iyy, ixy, denom):
                     break
             if not peak:
                 continue
-            if n == out.shape[0]:
-                grown = np.empty((2 * n, 2))
-                grown[:n] = out
-                out = grown
             dx = half * (resp[y, x - 1] - resp[y, x + 1]) / min(resp[y, x - 1] + resp[y, x + 1] - np.float32(2) * r0,
                                                                 np.float32(-1e-12))
             dy = half * (resp[y - 1, x] - resp[y + 1, x]) / min(resp[y - 1, x] + resp[y + 1, x] - np.float32(2) * r0,
@@ -1741,7 +1954,9 @@ def _dedupe_kernel(pts, tol):
     """(N,) bool: which of (N, 2) ``pts`` [px] to keep when merging points closer than ``tol`` [px]
     (two candidates that converged to one corner): each point before the later ones."""
     n = pts.shape[0]
-    keep = np.ones(n, np.bool_)
+    keep = np.empty(n, np.bool_)
+    for k in range(n):
+        keep[k] = True
     for k in range(n):
         if keep[k]:
             for j in range(n):
