@@ -804,7 +804,8 @@ def parameter_basis(nominal: DeltaGeometry, families, directions) -> tuple[np.nd
                 # Moving the three carriages along their towers by the same
                 # amount moves the tool as a whole (exactly vertically for
                 # vertical towers); the singular values show it null with
-                # tilted towers as well (relative 1e-8, the difference noise).
+                # tilted towers as well, together with small changes of the
+                # radius and angles (relative 2e-16 with the analytic Jacobian).
                 block = zs
                 gauges.append("mean of endstop_offset held at nominal: a common endstop shift moves the tool as "
                               "a whole, which " + ("the z datum's offset absorbs" if "z" in directions
