@@ -81,8 +81,8 @@ def add_parser(sub) -> None:
     d.add_argument("--keep-images", action="store_true",
                    help="keep the verification runs' images (about 0.5 MB a point; the calibration scan's are kept)")
     d.add_argument("--image-storage", choices=["full", "crop", "none"], default="full",
-                   help="how the x-y calibration scan stores its images: full (default; 541 KB a stop, measured on "
-                        "the simulated camera), crop (a --crop-px square around the laser spot, the rest flat: 212 KB "
+                   help="how the x-y calibration scan stores its images: full (default; 567 KB a stop, measured on "
+                        "the simulated camera), crop (a --crop-px square around the laser spot, the rest flat: 223 KB "
                         "a stop at 480 px) or none (deleted once processed)")
     d.add_argument("--crop-px", type=int, default=480, metavar="PX",
                    help="side of the square --image-storage crop keeps around the spot [px] (default 480)")

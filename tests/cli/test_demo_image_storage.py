@@ -29,5 +29,5 @@ def test_the_help_says_what_each_storage_costs(capsys):
     with pytest.raises(SystemExit):
         main(["demo", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "--image-storage {full,crop,none}" in text and "541 KB a stop, measured" in text
-    assert "212 KB a stop at 480 px" in text and "--crop-px PX" in text
+    assert "--image-storage {full,crop,none}" in text and "567 KB a stop, measured" in text
+    assert "223 KB a stop at 480 px" in text and "--crop-px PX" in text
