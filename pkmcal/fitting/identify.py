@@ -875,6 +875,11 @@ class _Problem:
         # The point of the last complete evaluation and its inner solutions: least_squares asks for the
         # Jacobian where it has just evaluated the residuals, whose solves need not be repeated.
         self._solved = (None, None)
+        # Per group, the inverse derivative of position by command from the last Jacobian (forward:
+        # (N,) 1 / (d phi_z / d c_z); inverse at physical height: (N, 3, 3)): warm-started solves
+        # step by it (a chord iteration) and need about half the model evaluations of plain
+        # fixed-point steps, to the same stopping rule.
+        self._gain = [None] * len(self._groups)
 
     def model(self, ug, ud) -> DeltaModel:
         p = self.p0 + self.B @ ug
@@ -898,11 +903,18 @@ class _Problem:
 
     def _solve_group(self, gi: int, model: DeltaModel, warm) -> np.ndarray:
         (kind, fixed, height, z), pts = self._groups[gi]
+        gain = None if warm is None else self._gain[gi]
         if kind == "forward":
-            c, phys = model._at_height(pts[:, :2], pts[:, 2].copy(), None if warm is None else warm[:, 2].copy())
+            if gain is None:
+                c, phys = model._at_height(pts[:, :2], pts[:, 2].copy(), None if warm is None else warm[:, 2].copy())
+            else:
+                c, phys = _chord_height(model, pts, warm, gain)
             self._warm[gi] = c
             return pts - phys
-        c = model._xy_commands(pts, z, height, warm)
+        if height == "physical" and gain is not None:
+            c = _chord_target(model, np.column_stack([pts, np.full(len(pts), float(z))]), warm, gain)
+        else:
+            c = model._xy_commands(pts, z, height, warm)
         self._warm[gi] = c
         out = np.zeros((len(pts), 3))
         out[:, :2] = c[:, :2] - pts
@@ -992,11 +1004,13 @@ class _Problem:
                     phi = math.radians(model0.datum["xy_rotation"])
                     dc[:, 0], dc[:, 1] = (math.cos(phi) * dc[:, 0] - math.sin(phi) * dc[:, 1],
                                           math.sin(phi) * dc[:, 0] + math.cos(phi) * dc[:, 1])
+                self._gain[gi] = 1.0 / dc[:, 2, 2]
                 dcz = -dphi[:, 2, :] / dc[:, 2, 2][:, None]
                 blocks.append(-(dphi + dc[:, :, 2][:, :, None] * dcz[:, None, :]))
             elif height == "physical":
                 # c solves phi(c) = target: dc = -(dphi/dc)^-1 dphi.
-                out = -(model0.command_jacobian(c, inverse=True) @ dphi)
+                self._gain[gi] = model0.command_jacobian(c, inverse=True)
+                out = -(self._gain[gi] @ dphi)
                 out[:, 2, :] = 0.0
                 blocks.append(out)
             else:
@@ -1011,6 +1025,38 @@ class _Problem:
         rows = [self.weights[o.direction] * blocks[gi][:, "xyz".index(o.direction), :]
                 for o, gi in zip(self.obs, self._group)]
         return np.vstack(rows)
+
+
+def _chord_height(model: DeltaModel, pts: np.ndarray, warm: np.ndarray, gain: np.ndarray):
+    """:meth:`DeltaModel._at_height` from the commands ``warm`` (N, 3), stepping c_z by ``gain`` (N,) times
+    the height error (a chord iteration; the same stopping rule and errors)."""
+    xy, z, cz0 = pts[:, :2], pts[:, 2], warm[:, 2]
+    reached = [None]
+
+    def height(y: np.ndarray) -> np.ndarray:
+        reached[0] = model.physical_from_command(np.column_stack([xy, cz0 + gain * (y - z)]))
+        return reached[0][:, 2]
+
+    res = fixed_point_inverse(height, z, None, tol=_SOLVE_TOL, max_iter=_SOLVE_ITER)
+    c = np.column_stack([xy, cz0 + gain * (res.x - z)])
+    if not res.all_converged:
+        _not_converged(c, res.residual)
+    return c, reached[0]
+
+
+def _chord_target(model: DeltaModel, t: np.ndarray, warm: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """:meth:`DeltaModel.command_from_physical` of the (N, 3) targets ``t`` from the commands ``warm``,
+    stepping by ``gain`` (N, 3, 3) times the position error (a chord iteration; the same stopping rule
+    and errors)."""
+
+    def commands(y: np.ndarray) -> np.ndarray:
+        return warm + (gain @ (y - t)[:, :, None])[:, :, 0]
+
+    res = fixed_point_inverse(lambda y: model.physical_from_command(commands(y)), t, None, tol=_SOLVE_TOL,
+                              max_iter=_SOLVE_ITER)
+    if not res.all_converged:
+        _not_converged(t, res.residual)
+    return commands(res.x)
 
 
 def _project_datum(J: np.ndarray, n_g: int) -> np.ndarray:
