@@ -804,7 +804,8 @@ def _fit_h_kernel(src, dst, n, H):
     for i in range(3):
         for j in range(3):
             Hd[i, j] /= h22
-    det = (Hd[0, 0] * (Hd[1, 1] * Hd[2, 2] - Hd[1, 2] * Hd[2, 1]) - Hd[0, 1] * (Hd[1, 0] * Hd[2, 2] - Hd[1, 2] * Hd[2, 0])
+    det = (Hd[0, 0] * (Hd[1, 1] * Hd[2, 2] - Hd[1, 2] * Hd[2, 1])
+           - Hd[0, 1] * (Hd[1, 0] * Hd[2, 2] - Hd[1, 2] * Hd[2, 0])
            + Hd[0, 2] * (Hd[1, 0] * Hd[2, 1] - Hd[1, 1] * Hd[2, 0]))
     if abs(det) < 1e-12:
         return False
@@ -1210,9 +1211,10 @@ def _kept_labels(lab: np.ndarray, idx: np.ndarray, H: np.ndarray):
     """The kept corners' labels shifted to start at 0, (K, 2) int, and H (3, 3) for them."""
     labels = lab[idx]
     shift = labels.min(axis=0)
-    labels = labels - shift
-    T = np.array([[1.0, 0, shift[0]], [0, 1.0, shift[1]], [0, 0, 1.0]])
-    return labels, H @ T
+    labels -= shift
+    H = H.copy()
+    H[:, 2] += H[:, 0] * shift[0] + H[:, 1] * shift[1]     # H @ [[1, 0, si], [0, 1, sj], [0, 0, 1]]
+    return labels, H
 
 
 _CELL_CENTRE = np.array([[0.5, 0.5], [0.35, 0.35], [0.65, 0.35], [0.35, 0.65], [0.65, 0.65]])
