@@ -275,19 +275,7 @@ class DeltaModel:
         """
         c = np.atleast_2d(np.asarray(commands, dtype=float))
         q = carriages_from_position(self.nominal, c)
-        phi = math.radians(self.datum["xy_rotation"])
-        cs, sn = math.cos(phi), math.sin(phi)
-        if inverse:
-            # The true position before the datum (the inverse kinematics' own frame).
-            p = position_from_carriages(self.geometry, q)
-            J = position_carriage_jacobian(self.nominal, q) @ inverse_kinematics_jacobian(self.geometry, p)
-            if phi:
-                J[:, :, 0], J[:, :, 1] = cs * J[:, :, 0] - sn * J[:, :, 1], sn * J[:, :, 0] + cs * J[:, :, 1]
-            return J
-        J = position_carriage_jacobian(self.geometry, q) @ inverse_kinematics_jacobian(self.nominal, c)
-        if phi:
-            J[:, 0], J[:, 1] = cs * J[:, 0] - sn * J[:, 1], sn * J[:, 0] + cs * J[:, 1]
-        return J
+        return _command_jacobian(self, c, q, position_from_carriages(self.geometry, q) if inverse else None)
 
     def command_from_physical(self, targets, start=None) -> np.ndarray:
         """(N, 3) physical targets -> (N, 3) commands that reach them [mm].
@@ -436,6 +424,22 @@ def geometry_from_dict(d, where: str) -> DeltaGeometry:
         raise ValueError(f"{where}: not a DeltaGeometry ({exc}); fields are those of DeltaGeometry.to_dict()") from None
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
+
+
+def _command_jacobian(model: DeltaModel, c: np.ndarray, q: np.ndarray, p: np.ndarray | None) -> np.ndarray:
+    """:meth:`DeltaModel.command_jacobian` at commands ``c`` (N, 3) with their carriages ``q = h(c)``;
+    given the true TCP positions ``p = g(q)`` (N, 3, before the datum), the inverse matrices."""
+    phi = math.radians(model.datum["xy_rotation"])
+    cs, sn = math.cos(phi), math.sin(phi)
+    if p is not None:
+        J = position_carriage_jacobian(model.nominal, q) @ inverse_kinematics_jacobian(model.geometry, p)
+        if phi:
+            J[:, :, 0], J[:, :, 1] = cs * J[:, :, 0] - sn * J[:, :, 1], sn * J[:, :, 0] + cs * J[:, :, 1]
+        return J
+    J = position_carriage_jacobian(model.geometry, q) @ inverse_kinematics_jacobian(model.nominal, c)
+    if phi:
+        J[:, 0], J[:, 1] = cs * J[:, 0] - sn * J[:, 1], sn * J[:, 0] + cs * J[:, 1]
+    return J
 
 
 def _model_jacobian(G: np.ndarray, p: np.ndarray, datum: dict) -> np.ndarray:
@@ -995,21 +999,17 @@ class _Problem:
             else:
                 c = solved[gi]
             q = carriages_from_position(self.nominal, c)
-            p, Jq, G = position_jacobians(model0.geometry, q)
+            p, _, G = position_jacobians(model0.geometry, q)
             dphi = _model_jacobian(G, p, model0.datum) @ TD
             if kind == "forward":
                 # c_z solves phi_z(c) = z: dc_z = -dphi_z / (d phi_z / d c_z); dphi/dc = R (dg/dq) (dh/dr).
-                dc = Jq @ inverse_kinematics_jacobian(self.nominal, c)
-                if model0.datum["xy_rotation"]:
-                    phi = math.radians(model0.datum["xy_rotation"])
-                    dc[:, 0], dc[:, 1] = (math.cos(phi) * dc[:, 0] - math.sin(phi) * dc[:, 1],
-                                          math.sin(phi) * dc[:, 0] + math.cos(phi) * dc[:, 1])
+                dc = _command_jacobian(model0, c, q, None)
                 self._gain[gi] = 1.0 / dc[:, 2, 2]
                 dcz = -dphi[:, 2, :] / dc[:, 2, 2][:, None]
                 blocks.append(-(dphi + dc[:, :, 2][:, :, None] * dcz[:, None, :]))
             elif height == "physical":
                 # c solves phi(c) = target: dc = -(dphi/dc)^-1 dphi.
-                self._gain[gi] = model0.command_jacobian(c, inverse=True)
+                self._gain[gi] = _command_jacobian(model0, c, q, p)
                 out = -(self._gain[gi] @ dphi)
                 out[:, 2, :] = 0.0
                 blocks.append(out)
