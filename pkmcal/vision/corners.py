@@ -30,6 +30,15 @@ board +v). "Roughly" means within +-45 degrees.
 
 Every failure raises :class:`DetectionFailure` with a ``reason`` instead of
 returning a doubtful answer.
+
+Speed (issue 14): past OpenCV's filters and ``cornerSubPix``, the fast detector's steps (the
+saddle maxima, the ring tests, the edge directions, the lattice labelling and its homographies,
+the label checks, the visible board) run as numba kernels, about 0.8 ms of CPU per 700 x 875
+view in all (``benchmarks/bench_vision.py``, measured on the shared 2-core machine at load 2,
+against 2.3 ms before). They are written with plain loops, not numba's ``np.linalg``,
+``np.median`` or array reductions, because those take numba seconds each to compile: a clean
+checkout compiles the module's kernels once, in about 27 s of CPU (measured there), and caches
+them in ``__pycache__``.
 """
 
 from __future__ import annotations
