@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 from concurrent.futures import ProcessPoolExecutor
 
+import numpy as np
+
 from pkmcal.studies.compare import run_compare
 from pkmcal.studies.evaluate import pooled
-from pkmcal.studies.realmaps import FLOOR_REMOVED, floor_table
+from pkmcal.studies.realmaps import FLOOR_REMOVED, floor_table, scheme_floor_summary
 from pkmcal.studies.study import load_study, run_study
 
 __all__ = ["add_parser"]
@@ -53,9 +55,17 @@ def _print_maps(res) -> None:
     with_floor = int(res.per_map["floor_mean_abs_mm"].notna().sum())
     print(f"  median mean abs over {len(res.per_map)} maps ({res.table['evaluation'].iloc[0]})"
           + (f"; median ratio to the floor over the {with_floor} maps that have one:" if ratio else ":"))
+    own = {}
+    if res.scheme_floors is not None and len(res.scheme_floors):
+        own = scheme_floor_summary(res.scheme_floors).set_index("scheme")["worst_machine_median_ratio"].to_dict()
     for scheme, r in med.iterrows():
         extra = f"  {ratio[scheme]:.2f} x the floor" if scheme in ratio else ""
+        if scheme in own and np.isfinite(own[scheme]):
+            extra += f", {own[scheme]:.2f} x its own floor (worst machine)"
         print(f"    {scheme:<14} {r['median']:.4f} mm  ({int(r['count'])} maps){extra}")
+    if own:
+        print("  own floor: the probe's noise, the fitted points' noise carried into the prediction and the "
+              "probing-direction term (summary.md, scheme_floors.csv)")
 
 
 def _study(args) -> int:
@@ -124,7 +134,10 @@ def add_parser(sub) -> None:
                         "--out/maps/ as they finish) and score only the others; the settings must be the same")
     c.add_argument("--floor", action=argparse.BooleanOptionalAction, default=True,
                    help="--map: estimate the probe's noise floor from repeat maps of one machine (bundled maps by "
-                        "their printer, other maps by their folder) and print each scheme's ratio to it")
+                        "their printer, other maps by their folder) and print each scheme's ratio to it, and (held-out) "
+                        "to its own floor: that noise carried through the scheme's fit plus the probing-direction "
+                        "term, by simulation (scheme_floors.csv; 3.8 s for the 7 bundled maps with a floor, "
+                        "measured on a 2-core machine at load 1)")
     c.add_argument("--residual-figures", type=int, default=2, metavar="N",
                    help="--map: draw the residual figure of the first N maps (default 2; one took 60-120 s on a "
                         "shared 2-core machine at load 12)")

@@ -61,7 +61,8 @@ from pkmcal.studies.evaluate import (COLUMNS, EVALUATION_MEANING, EVALUATIONS, H
                                      pooled, rim_rows)
 from pkmcal.studies.geometry import geometry_markdown, geometry_table, identify_map_geometry
 from pkmcal.studies.plots import figure_learning_curves, figure_residual_maps, plot_scheme_bars
-from pkmcal.studies.realmaps import FLOOR_REMOVED, floor_table, list_real_maps, load_real_map, machine_of, noise_floor
+from pkmcal.studies.realmaps import (FLOOR_REMOVED, floor_table, list_real_maps, load_real_map, machine_of, noise_floor,
+                                     scheme_floor_summary, scheme_floor_table)
 from pkmcal.studies.study import DEFAULT_SPACINGS, calibrate_and_verify, learning_curve, session_needed
 from pkmcal.workflow.calibration import load_xy_maps, load_z_map
 
@@ -103,6 +104,8 @@ class CompareResult:
     """Maps: the names whose results an earlier run wrote and ``resume=True`` read back."""
     geometry: list | None = None
     """With ``config``: one :class:`pkmcal.studies.geometry.GeometryReport` per map."""
+    scheme_floors: pd.DataFrame | None = None
+    """Maps, headline protocol, with a floor: :func:`pkmcal.studies.realmaps.scheme_floor_table`."""
 
 
 def available_schemes(names: Iterable[str]) -> list[str]:
@@ -476,7 +479,7 @@ def _save(fig, stem: Path) -> list[Path]:
 
 def _map_summary(frame: pd.DataFrame, best: pd.DataFrame, evaluation: str, schemes, files, wall: float, *,
                  floor: dict | None = None, per_map: pd.DataFrame | None = None, skipped=(), resumed=(),
-                 figures: int = RESIDUAL_FIGURES) -> str:
+                 figures: int = RESIDUAL_FIGURES, scheme_floors: pd.DataFrame | None = None) -> str:
     pool = pooled(frame)
     how = EVALUATION_MEANING[evaluation]
     table = pool[["source", "direction", "scheme", "mean_abs", "rms", "max_abs", "p95", "n_train", "n_test",
@@ -513,6 +516,15 @@ def _map_summary(frame: pd.DataFrame, best: pd.DataFrame, evaluation: str, schem
                   "|noise| at the scored points.", "", _md_table(mach), "",
                   "Each scheme beside the floor (maps of a machine with a floor; ratio = error / floor, median "
                   "over the maps):", "", _md_table(ft), "", "Pairs:", "", _md_table(pairs), ""]
+        if scheme_floors is not None and len(scheme_floors):
+            lines += ["### Each scheme beside its own floor", "",
+                      "The bare floor above is the scored points' own noise. A prediction from noisy fitted "
+                      "points carries their noise too, and firmware probes a mesh row by row in alternating "
+                      "directions: part of each reading flips with the direction (the probing-direction term, "
+                      "fitted per map), and the fitted sub-grid's rows were all probed one way. A scheme's own "
+                      "floor is its held-out score on synthetic readings of only that noise and that term, on "
+                      "the same split (`scheme_floors.csv`, 8 draws); ratio = error / own floor, median per "
+                      "machine:", "", _md_table(scheme_floor_summary(scheme_floors)), ""]
     elif floor is not None:
         lines += ["## Noise floor of the maps", "", "No two maps of one machine share enough nodes: no floor "
                   "(repeat maps of one printer on the same mesh give one).", ""]
@@ -705,7 +717,10 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
         same (else ValueError); a map whose content changed is scored again.
     floor : bool
         Maps: estimate the noise floor from repeat maps of one machine
-        (:func:`pkmcal.studies.realmaps.noise_floor`) and put each scheme beside it.
+        (:func:`pkmcal.studies.realmaps.noise_floor`) and put each scheme beside it; on the
+        headline protocol also beside its own floor (the probe's noise, the training noise its
+        prediction carries and the probing-direction term, by simulation:
+        :func:`pkmcal.studies.realmaps.scheme_floor_table`, ``scheme_floors.csv``).
     residual_figures : int
         Maps: draw the residual figure of the first this many maps (default :data:`RESIDUAL_FIGURES`).
     config : path, sequence of paths or PrinterConfig, optional
@@ -762,11 +777,17 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
                                         on_done=write_map)
         reports = None if cfg is None else [identify_map_geometry(m, cfg, source=n) for n, m in loaded]
         nf = noise_floor(loaded) if floor else None
+        own = None
+        if nf is not None and nf.get("machines") and evaluation == HEADLINE:
+            own = scheme_floor_table(loaded, frame, nf, coarse_spacing=spacing, geometry=geometry)
         per_map = per_map_table(frame, loaded, nf, walls)
         best = best_schemes(frame)
         atomic_write(out / "results.csv", frame.to_csv(index=False, float_format="%.6g"))
         atomic_write(out / "per_map.csv", per_map.to_csv(index=False, float_format="%.6g"))
         files += [out / "results.csv", out / "per_map.csv"]
+        if own is not None:
+            atomic_write(out / "scheme_floors.csv", own.to_csv(index=False, float_format="%.6g"))
+            files.append(out / "scheme_floors.csv")
         residual_figures = whole(residual_figures, "--residual-figures", minimum=0)
         for (src, d), (xy, res) in list(residuals.items())[:residual_figures]:
             fig = figure_residual_maps(xy, res, direction=d, title=f"{src}: {evaluation} residual "
@@ -779,13 +800,14 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
             atomic_write(out / "geometry.csv", geometry_table(reports).to_csv(index=False, float_format="%.8g"))
             files.append(out / "geometry.csv")
         text = _map_summary(frame, best, evaluation, used, files, time.perf_counter() - t0, floor=nf,
-                            per_map=per_map, skipped=skipped, resumed=resumed, figures=residual_figures)
+                            per_map=per_map, skipped=skipped, resumed=resumed, figures=residual_figures,
+                            scheme_floors=own)
         if reports:
             text += "\n" + geometry_markdown(reports)
         atomic_write(out / "summary.md", text)
         files.append(out / "summary.md")
         return CompareResult(out=out, table=frame, best=best, files=files, geometry=reports, floor=nf,
-                             per_map=per_map, skipped=skipped, resumed=resumed)
+                             per_map=per_map, skipped=skipped, resumed=resumed, scheme_floors=own)
 
     res = compare_machine(machine, schemes, spacing=spacing, cycles=cycles, measurement=measurement, quick=quick,
                           seed=seed, evaluation=evaluation, k=QUICK["k"] if quick else k, progress=progress)

@@ -50,7 +50,8 @@ from pkmcal.export.firmware import load_firmware_map
 from pkmcal.studies.evaluate import held_out_grid, map_lattice, pooled
 
 __all__ = ["REAL_MAPS_DIR", "MACHINES", "FLOOR_REMOVED", "list_real_maps", "real_map_path", "load_real_map",
-           "machine_of", "noise_floor", "floor_table", "DIRECTION_SURFACE_DEGREE", "direction_term", "scheme_floor"]
+           "machine_of", "noise_floor", "floor_table", "DIRECTION_SURFACE_DEGREE", "direction_term", "scheme_floor",
+           "scheme_floor_table", "scheme_floor_summary"]
 
 REAL_MAPS_DIR = Path(__file__).resolve().parents[2] / "data" / "heightmaps"
 """Where the maps are: ``<repository>/data/heightmaps``."""
@@ -299,7 +300,8 @@ def direction_term(emap: ErrorMap, degree: int = DIRECTION_SURFACE_DEGREE) -> di
 
 
 def scheme_floor(emap: ErrorMap, schemes, sigma: float, *, term=None, draws: int = 8,
-                 seed: int | np.random.Generator = 0, metric: str = "mean_abs") -> pd.DataFrame:
+                 seed: int | np.random.Generator = 0, metric: str = "mean_abs", coarse_spacing: float | None = None,
+                 geometry=None) -> pd.DataFrame:
     """Each scheme's own floor on the headline protocol: its score on readings of nothing but the probe.
 
     The map's usable nodes are given synthetic readings, the probe's noise
@@ -323,6 +325,9 @@ def scheme_floor(emap: ErrorMap, schemes, sigma: float, *, term=None, draws: int
     draws : int
         Noise draws averaged (seeded).
     seed : int or numpy.random.Generator
+    coarse_spacing, geometry :
+        Passed to :func:`pkmcal.studies.evaluate.held_out_grid` (the split and the
+        model schemes' nominal geometry), as the map itself was scored.
 
     Returns
     -------
@@ -345,7 +350,86 @@ def scheme_floor(emap: ErrorMap, schemes, sigma: float, *, term=None, draws: int
         dev = np.where(use, base + rng.normal(0.0, sigma, len(base)), np.nan)
         synth = ErrorMap(emap.direction, emap.points, dev, emap.spread, emap.count, emap.rejected, emap.flags,
                          dict(emap.meta), emap.physical)
-        scores.append(pooled(held_out_grid(synth, schemes)).set_index("scheme")[metric].astype(float))
+        scores.append(pooled(held_out_grid(synth, schemes, coarse_spacing, geometry=geometry))
+                      .set_index("scheme")[metric].astype(float))
     table = pd.concat(scores, axis=1)
     return pd.DataFrame({"scheme": table.index, f"floor_{metric}_mm": table.mean(axis=1).to_numpy(),
                          "floor_sd_mm": table.std(axis=1, ddof=1).fillna(0.0).to_numpy()})
+
+
+def scheme_floor_table(maps, frame: pd.DataFrame, floor: dict, *, schemes=None, draws: int = 8, seed: int = 0,
+                       coarse_spacing: float | None = None, geometry=None) -> pd.DataFrame:
+    """Each scheme's held-out score beside its own floor, per map of a machine with a measured floor.
+
+    For every z map whose machine has a floor (:func:`noise_floor`), the map's
+    probing-direction term (:func:`direction_term`) and the machine's sigma give
+    each scheme's own floor (:func:`scheme_floor`: the held-out points' noise, the
+    training noise the prediction carries, and the rows probed the other way), and
+    the scheme's held-out score on the map (``frame``, the headline protocol) is
+    put beside it.
+
+    Parameters
+    ----------
+    maps : sequence of (name, ErrorMap)
+    frame : DataFrame
+        The headline evaluation of those maps (:func:`pkmcal.studies.evaluate.held_out_grid`
+        rows, ``source`` = the map's name).
+    floor : dict
+        :func:`noise_floor`'s result.
+    schemes : sequence of str, optional
+        Default: the schemes of ``frame``.
+    draws, seed : see :func:`scheme_floor`.
+    coarse_spacing, geometry : as the maps were scored.
+
+    Returns
+    -------
+    DataFrame
+        One row per map and scheme: ``source, machine, scheme, sigma_mm,
+        direction_slope_mm_per_m, direction_rms_mm, floor_mean_abs_mm, mean_abs_mm, ratio``
+        (error / own floor). Empty without a machine that has a floor.
+    """
+    cols = ["source", "machine", "scheme", "sigma_mm", "direction_slope_mm_per_m", "direction_rms_mm",
+            "floor_mean_abs_mm", "mean_abs_mm", "ratio"]
+    head = pooled(frame)
+    head = head[head["direction"] == "z"]
+    score = head.pivot_table(index="source", columns="scheme", values="mean_abs", aggfunc="first")
+    use = list(dict.fromkeys(head["scheme"])) if schemes is None else list(schemes)
+    rows = []
+    for name, emap in maps:
+        if emap.direction != "z" or name not in floor.get("map_floor", {}) or name not in score.index:
+            continue
+        mach = next(m for m, v in floor["machines"].items() if name in v["maps"])
+        sigma = float(floor["machines"][mach]["sigma_mm"])
+        d = direction_term(emap)
+        own = scheme_floor(emap, use, sigma, term=d["term_mm"], draws=draws, seed=seed,
+                           coarse_spacing=coarse_spacing, geometry=geometry).set_index("scheme")
+        for s in use:
+            sc = float(score.loc[name, s]) if s in score.columns else float("nan")
+            fl = float(own.loc[s, "floor_mean_abs_mm"]) if s in own.index else float("nan")
+            rows.append({"source": name, "machine": mach, "scheme": s, "sigma_mm": sigma,
+                         "direction_slope_mm_per_m": float(d["slope_mm_per_m"]), "direction_rms_mm": float(d["rms_mm"]),
+                         "floor_mean_abs_mm": fl, "mean_abs_mm": sc, "ratio": sc / fl if fl > 0 else float("nan")})
+    return pd.DataFrame(rows, columns=cols)
+
+
+def scheme_floor_summary(table: pd.DataFrame) -> pd.DataFrame:
+    """Median ratio to its own floor per scheme: per machine and over all maps (:func:`scheme_floor_table`).
+
+    Returns
+    -------
+    DataFrame
+        One row per scheme, sorted by the worst machine's median ratio: ``scheme``,
+        ``maps``, ``median_ratio`` (all maps), ``worst_machine_median_ratio`` and one
+        ``median_ratio <machine>`` column per machine.
+    """
+    t = table[np.isfinite(table["ratio"].astype(float))]
+    if t.empty:
+        return pd.DataFrame(columns=["scheme", "maps", "median_ratio", "worst_machine_median_ratio"])
+    per = t.pivot_table(index="scheme", columns="machine", values="ratio", aggfunc="median")
+    out = pd.DataFrame({"maps": t.groupby("scheme")["source"].nunique(),
+                        "median_ratio": t.groupby("scheme")["ratio"].median(),
+                        "worst_machine_median_ratio": per.max(axis=1)})
+    for m in per.columns:
+        out[f"median_ratio {m}"] = per[m]
+    return out.sort_values("worst_machine_median_ratio", kind="stable").reset_index().rename(
+        columns={"index": "scheme"})

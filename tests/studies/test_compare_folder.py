@@ -92,6 +92,10 @@ def test_compare_a_folder_resume_and_the_per_map_table(tmp_path, capsys):
     summary = (out / "summary.md").read_text()
     assert "## Noise floor of the maps" in summary and "## Rim extrapolation (not in the headline)" in summary
     assert "printer.cfg" in summary
+    # each scheme beside its own floor (probe noise carried through the fit, probing-direction term)
+    own = pd.read_csv(out / "scheme_floors.csv")
+    assert sorted(own["source"].unique()) == ["m0", "m1", "m2"] and (own["floor_mean_abs_mm"] > 0).all()
+    assert len(r.scheme_floors) == len(own) and "### Each scheme beside its own floor" in summary
     files = sorted(p.name for p in (out / "maps").iterdir())
     assert files == ["m0_z.json", "m1_z.json", "m2_z.json"]
     first = pd.read_csv(out / "results.csv")
@@ -114,6 +118,7 @@ def test_compare_a_folder_resume_and_the_per_map_table(tmp_path, capsys):
                  "--no-progress", "--resume", "--residual-figures", "0"]) == 0
     printed = capsys.readouterr().out
     assert "noise floor folder" in printed and "x the floor" in printed and "median mean abs over 3 maps" in printed
+    assert "x its own floor (worst machine)" in printed
 
 
 def test_a_run_that_stops_keeps_the_maps_it_finished(tmp_path):

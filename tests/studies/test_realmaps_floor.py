@@ -7,11 +7,13 @@ probed in alternate directions (a reading term d_j (a + b x)), white noise.
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from pkmcal.errormap import ErrorMap
-from pkmcal.studies.evaluate import held_out_split, map_lattice
-from pkmcal.studies.realmaps import direction_term, scheme_floor
+from pkmcal.studies.evaluate import held_out_grid, held_out_split, map_lattice
+from pkmcal.studies.realmaps import (direction_term, noise_floor, scheme_floor, scheme_floor_summary,
+                                     scheme_floor_table)
 
 N, STEP = 15, 10.0
 I, J = np.meshgrid(np.arange(N), np.arange(N), indexing="xy")
@@ -78,3 +80,31 @@ def test_scheme_floor_refuses_bad_arguments():
         scheme_floor(emap, ["bilinear"], 0.01, term=np.zeros(3))
     with pytest.raises(ValueError, match="draws must be"):
         scheme_floor(emap, ["bilinear"], 0.01, draws=0)
+
+
+def test_scheme_floor_table_puts_each_scheme_beside_its_own_floor():
+    # Two repeat maps of one machine with a smooth bed (a cubic reproduces it): the cubic's held-out score
+    # is its own floor; a third map of that machine with bed detail finer than the fitted spacing is far above.
+    rng = np.random.default_rng(4)
+    sigma, term = 0.004, D * (0.002 + 0.1 / 1000.0 * XY[:, 0])
+    rough = 0.02 * np.sin(XY[:, 0] / 7.0) * np.cos(XY[:, 1] / 9.0)
+    maps = [("a", _map(_bed() + term + rng.normal(0, sigma, len(XY)))),
+            ("b", _map(_bed() + term + rng.normal(0, sigma, len(XY)))),
+            ("c", _map(_bed() + rough + term + rng.normal(0, sigma, len(XY)))),
+            ("other", _map(_bed() + rng.normal(0, sigma, len(XY))))]
+    groups = {"a": "m1", "b": "m1", "c": "m1", "other": "m2"}
+    nf = noise_floor(maps, groups)
+    assert set(nf["machines"]) == {"m1"} and nf["machines"]["m1"]["sigma_mm"] == pytest.approx(sigma, rel=0.25)
+    schemes = ["cubic", "bilinear"]
+    frame = pd.concat([held_out_grid(m, schemes, source=n) for n, m in maps])
+    t = scheme_floor_table(maps, frame, nf, draws=4)
+    assert set(t["source"]) == {"a", "b", "c"} and set(t["machine"]) == {"m1"}     # "other" has no floor
+    r = t.set_index(["source", "scheme"])["ratio"]
+    assert 0.8 < r[("a", "cubic")] < 1.25 and 0.8 < r[("b", "cubic")] < 1.25
+    assert r[("c", "cubic")] > 1.5
+    assert (t["direction_slope_mm_per_m"].iloc[0] > 0.05)
+    np.testing.assert_allclose(t["ratio"], t["mean_abs_mm"] / t["floor_mean_abs_mm"])
+    s = scheme_floor_summary(t).set_index("scheme")
+    assert s.loc["cubic", "maps"] == 3
+    assert s.loc["cubic", "median_ratio m1"] == pytest.approx(np.median([r[(k, "cubic")] for k in "abc"]))
+    assert scheme_floor_summary(t.iloc[:0]).empty
