@@ -80,8 +80,9 @@ def _measure_pair(root: str, row: dict, options: dict, checked: bool) -> dict:
         if img is None:
             out.update(flag="corrupt_image", reason=f"{row[key]}: missing, empty or not a readable PNG")
             return out
-        if img.ndim == 3:
-            img = img[..., 0]
+        if img.ndim == 3 and img.shape[2] in (1, 2):
+            img = img[..., 0]  # grey (+ alpha); colour (BGR[A]) goes to measure_point's grey conversion,
+            # the one the camera driver applies to a colour camera's frames
         imgs.append(img)
     opts = dict(options)
     intr = opts.pop("intrinsics", None)

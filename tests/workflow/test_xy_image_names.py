@@ -10,6 +10,8 @@ of data/sample_xy_images (copied).
 import shutil
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
 from pkmcal.session import OutsideSessionError
@@ -65,3 +67,20 @@ def test_links_inside_missing_files_and_unusual_names_are_processed_or_flagged(f
         assert a["flag"] == b["flag"], p
         assert a["flag"] or (a["frac_u"], a["frac_v"]) == (b["frac_u"], b["frac_v"]), p
     assert (ref["flag"] == "").sum() >= 6 and flags[1] == "" and flags[5] == "" and flags[6] == ref.set_index("point")["flag"][6]
+
+
+def test_colour_pngs_are_converted_to_grey_as_the_camera_driver_does(folder):
+    # A colour image pair written by another tool (BGR): processed through the same BGR-to-grey
+    # conversion as a colour camera's frames, not by its first (blue) channel. Here the blue channel
+    # is the negative of the picture, so the first channel alone would find no spot.
+    images = folder / "images" / "c00"
+    for kind in ("laser", "led"):
+        p = images / f"p00002_{kind}.png"
+        g = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        assert g.ndim == 2
+        cv2.imwrite(str(p), np.dstack([255 - g, g, g]))
+    ref = process_xy_session(SAMPLE, workers=1, progress=False, write=False).set_index("point").loc[2]
+    got = process_xy_session(folder, workers=1, progress=False, write=False).set_index("point").loc[2]
+    assert ref["flag"] == "" and got["flag"] == "", got["reason"]
+    assert abs(got["frac_u"] - ref["frac_u"]) < 0.01 and abs(got["frac_v"] - ref["frac_v"]) < 0.01   # [mm]
+    assert got["square_white"] == ref["square_white"]
