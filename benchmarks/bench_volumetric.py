@@ -10,6 +10,8 @@ Protocol (issue 11), every scheme on the same measured planes and the same verif
   benchmarks/bench_vision.py measures), one x-y datum (the lowest plane's) and absolute z;
 - schemes: the per-plane blend (linear, cubic), the carriage-space scheme (with each plane's set-up errors
   fitted, its default), the same with its smoothing chosen by leaving each plane out ("carriage-cv"), the
+  same with the common z field's prior size estimated from the data ("carriage-ml"), the
+  same with the common z field's prior size estimated from the data ("carriage-ml"), the
   hybrid (geometry from all planes plus blended residuals), the single-plane calibration of the lowest plane (the paper's
   method), the single-plane oracle (the exact inverse of the lowest plane as a 2-D compensation: the
   best any single-plane calibration can do) and the 3-D oracle (the noise floor);
@@ -19,6 +21,8 @@ Protocol (issue 11), every scheme on the same measured planes and the same verif
   120.4 mm so that it stays in the calibrated circle), one cycle, the x-y datum fixed at 0 mm;
 - 2 planes (0 and 200 mm): the same verification;
 - 220 mm (20 mm above the top plane): refused by default, then with extrapolation allowed;
+- the carriage scheme with the common z field's prior given (0.002 to 0.03 mm), and carriage against
+  carriage-ml on strong_bumps and warped_frame (large z frame terms: where the prior costs);
 - a machine with geometric errors only (paper_like's geometry plus carriage-scale errors, nothing
   else): the multi-plane identification's rod lengths and carriage scales against the truth;
 - a working tool 32 mm beside the laser's axis (a laser-engraving head) against the laser, with the
@@ -67,8 +71,10 @@ from pkmcal.volumetric.carriage import fit_carriage
 from pkmcal.workspace import CircularGrid
 
 MACHINE = "paper_like"
-SCHEMES = ("blend-linear", "blend-cubic", "carriage", "carriage-cv", "hybrid3d")
-SPEED_SCHEMES = ("blend-linear", "blend-cubic", "carriage", "hybrid3d")
+SCHEMES = ("blend-linear", "blend-cubic", "carriage", "carriage-cv", "carriage-ml", "hybrid3d")
+SPEED_SCHEMES = ("blend-linear", "blend-cubic", "carriage", "carriage-ml", "hybrid3d")
+OTHER_MACHINES = ("strong_bumps", "warped_frame")
+FIELD_PRIORS = (0.002, 0.005, 0.01, 0.03)
 
 
 def _r(v, n=4):
@@ -143,7 +149,8 @@ def main():
                        "carriage_plane_errors": comps3["carriage"].fit.plane_errors,
                        "carriage_cv_scores": [{"smoothing": r["smoothing"], "score": _r(r["score"], 2),
                                                "per_plane": [_r(p["score"], 2) for p in r["per_plane"]]}
-                                              for r in comps3["carriage-cv"].fit.smoothing_cv]}
+                                              for r in comps3["carriage-cv"].fit.smoothing_cv],
+                       "carriage_ml_field_sigma_z_mm": _r(comps3["carriage-ml"].fit.field_sigma_z, 5)}
     worst = {d: s3[best][d]["worst_mean_abs_mm"] for d in "xyz"}
     out["targets_3_planes"] = {
         "best_worst_mean_abs_mm": worst,
@@ -182,13 +189,27 @@ def main():
     # ---- 4 planes at uneven spacing (beyond the issue's protocol): what a plane spacing that no single
     # rail wavelength aliases gives, at 4/3 of the scans
     planes4 = direct_planes(rig, plane_setups([0, 70, 130, 200]), grid, cycles=2)
-    comps4 = fit_volumetric(planes4, spec.nominal, schemes=("carriage", "carriage-cv", "blend-linear"),
+    comps4 = fit_volumetric(planes4, spec.nominal, schemes=("carriage", "carriage-cv", "carriage-ml", "blend-linear"),
                             single_plane=False)
     comps4["oracle"] = "oracle"
     tab4 = _verify(rig, comps4, vgrid, heights, before=False)
     s4 = summarise(tab4, list(comps4), heights)
     out["planes_4"] = {"heights_mm": [0, 70, 130, 200], "schemes": s4,
                        "note": "not the issue's protocol: 4 planes at uneven spacing, 4/3 of its scans"}
+
+    # ---- the common z field's prior (carriage scheme, 3 planes): the size given, against free and "ml"
+    sweep = {f"{v:g}": fit_carriage(planes3, spec.nominal, field_sigma_z=v) for v in FIELD_PRIORS}
+    sweep["oracle"] = "oracle"
+    s_sw = summarise(_verify(rig, sweep, vgrid, heights, before=False), list(sweep), heights)
+    out["field_prior_sweep"] = {
+        "note": "carriage scheme, 3 planes, field_sigma_z given [mm]; free (None) and ml are planes_3's carriage "
+                "and carriage-ml; paper_like's own z frame terms are 0.0015-0.003 mm bumps and waves",
+        "worst_ratio_to_oracle": {k: {d: s_sw[k][d]["worst_ratio_to_oracle"] for d in "xyz"}
+                                  for k in sweep if k != "oracle"}}
+
+    # ---- the same protocol on the other presets: what the z field's prior costs where the frame's z terms
+    # are large (strong_bumps: 0.025-0.05 mm bumps; warped_frame: 0.03-0.15 mm)
+    out["other_machines"] = {m: _other_machine(m, spacing, heights) for m in OTHER_MACHINES}
 
     # ---- geometric errors only: rods and carriage scales from several planes
     out["identification"] = _identification(spec, spacing)
@@ -198,6 +219,21 @@ def main():
 
     # ---- speed: fit + compensation of 10^6 targets
     _finish_speed(out, planes3, spec, R, t_start)
+
+
+def _other_machine(name, spacing, heights):
+    rig = open_sim_rig(name)
+    spec = rig.world.spec
+    R = spec.workspace_radius
+    vgrid = dict(radius=round(R - spacing / np.sqrt(2) - 0.01, 2), spacing=spacing)
+    planes = direct_planes(rig, plane_setups([0, 100, 200]), CircularGrid(R, spacing), cycles=2)
+    comps = fit_volumetric(planes, spec.nominal, schemes=("carriage", "carriage-ml"), single_plane=False)
+    comps["oracle"] = "oracle"
+    s = summarise(_verify(rig, comps, vgrid, heights, before=False), list(comps), heights)
+    return {k: {"worst_mean_abs_mm": {d: s[k][d]["worst_mean_abs_mm"] for d in "xyz"},
+                "worst_ratio_to_oracle": {d: s[k][d]["worst_ratio_to_oracle"] for d in "xyz"},
+                **({"field_sigma_z_mm": _r(comps[k].fit.field_sigma_z, 5)} if k == "carriage-ml" else {})}
+            for k in ("carriage", "carriage-ml")}
 
 
 def _finish_speed(out, planes3, spec, R, t_start):

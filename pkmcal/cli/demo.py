@@ -20,7 +20,7 @@ def _heights(text: str) -> list[float]:
     return out
 
 
-_SCHEME_CHOICES = VOLUMETRIC_SCHEMES + ("carriage-cv",)
+_SCHEME_CHOICES = VOLUMETRIC_SCHEMES + ("carriage-cv", "carriage-ml")
 
 
 def _schemes(text: str | None) -> tuple[str, ...]:
@@ -98,5 +98,6 @@ def add_parser(sub) -> None:
     d.add_argument("--schemes", metavar="S1,S2,...",
                    help="with --heights: the volumetric schemes to fit, among " + ", ".join(_SCHEME_CHOICES)
                         + " (default: " + ",".join(VOLUMETRIC_SCHEMES) + "; carriage-cv chooses the carriage "
-                        "scheme's smoothing by leaving each plane out: three planes or more, about 13 fits)")
+                        "scheme's smoothing by leaving each plane out: three planes or more, about 13 fits; carriage-ml "
+                        "estimates the prior size of the common z field from the data: three planes or more)")
     d.set_defaults(func=_demo)

@@ -246,6 +246,8 @@ def fit_volumetric(planes: Sequence[PlaneMaps], nominal, *, schemes: Sequence[st
         Among :data:`VOLUMETRIC_SCHEMES`; "blend-cubic" is skipped with fewer than three planes.
         ``"carriage-cv"``: the carriage scheme with its smoothing chosen by leaving each plane out
         (``fit_carriage(smoothing="cv")``, three planes or more; skipped with fewer).
+        ``"carriage-ml"``: the carriage scheme with the common z field's prior size estimated from the
+        data (``fit_carriage(field_sigma_z="ml")``, three planes or more; skipped with fewer).
     scheme_2d : str
         The 2-D scheme of the per-plane fits and residuals.
     single_plane : bool
@@ -272,11 +274,15 @@ def fit_volumetric(planes: Sequence[PlaneMaps], nominal, *, schemes: Sequence[st
             if len(planes) >= 3:
                 out[name] = fit_carriage(planes, nominal, residual=scheme_2d, z_range=z_range,
                                          smoothing="cv")
+        elif name == "carriage-ml":
+            if len(planes) >= 3:
+                out[name] = fit_carriage(planes, nominal, residual=scheme_2d, z_range=z_range,
+                                         field_sigma_z="ml")
         elif name == "hybrid3d":
             out[name] = fit_hybrid3d(planes, nominal, scheme_2d, z_range=z_range)
         else:
             raise ValueError(f"unknown volumetric scheme {name!r}; choose among {', '.join(VOLUMETRIC_SCHEMES)} "
-                             "or 'carriage-cv'")
+                             "or 'carriage-cv', 'carriage-ml'")
     if single_plane:
         low = planes[0]
         out["single-plane"] = Compensation(**fit_plane(low, scheme_2d), region=plane_region(low),

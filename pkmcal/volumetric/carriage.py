@@ -212,8 +212,15 @@ class CarriageModel:
         return 3 * self.n_basis[k] + 2 * self.harmonics
 
     def spline_basis(self, k: int, q) -> np.ndarray:
-        """(N, n_basis) cubic B-spline basis of tower k at carriages q [mm], continued as straight lines
-        beyond the fitted range."""
+        """(N, n_basis) cubic B-spline basis of tower k at carriages q [mm], continued beyond the fitted
+        range as straight lines from its ends with the slope of the least-squares line through the
+        function over the whole fitted range (its trend).
+
+        Beyond the measured travel a tower's errors go on by their long-term trend (a belt's scale, a
+        rail's tilt), not by the local slope of the last wiggle (a rail wave, the end of a bow): 20 mm
+        above the top plane of the bench's three planes (0, 100, 200 mm; ground truth) the mean z error
+        is 0.0043 mm with the trend against 0.0055 with the end slope on paper_like, 0.0071 against
+        0.0092 on warped_frame and 0.0096 against 0.0094 on strong_bumps (oracle 0.0023-0.0025)."""
         t = self.knots[k]
         lo, hi = self.q_range[k]
         q = np.asarray(q, dtype=float)
@@ -224,12 +231,21 @@ class CarriageModel:
         out = q < lo
         over = q > hi
         if out.any() or over.any():
-            eye = np.eye(self.n_basis[k])
-            dspl = BSpline(t, eye, 3).derivative()
-            d_lo, d_hi = dspl(lo), dspl(np.nextafter(hi, lo))
-            B[out] += (q[out] - lo)[:, None] * d_lo[None]
-            B[over] += (q[over] - hi)[:, None] * d_hi[None]
+            slope = self._trend_slope(k)
+            B[out] += (q[out] - lo)[:, None] * slope[None]
+            B[over] += (q[over] - hi)[:, None] * slope[None]
         return B
+
+    def _trend_slope(self, k: int) -> np.ndarray:
+        """(n_basis,) the least-squares slope of each basis function over tower k's fitted range."""
+        cache = self.__dict__.setdefault("_trend", {})
+        if k not in cache:
+            lo, hi = self.q_range[k]
+            s = np.linspace(lo, np.nextafter(hi, lo), 400)
+            Bs = BSpline.design_matrix(s, self.knots[k], 3).toarray()
+            sc = s - s.mean()
+            cache[k] = (sc[:, None] * (Bs - Bs.mean(axis=0))).sum(axis=0) / (sc ** 2).sum()
+        return cache[k]
 
     def pulley_basis(self, q) -> np.ndarray:
         """(N, 2 harmonics) ``sin, cos`` of ``2 pi j q / P`` for j = 1..harmonics."""
@@ -615,6 +631,9 @@ class CarriageFit:
         (``amplitude_std`` [mm], ``phase_std`` [deg]).
     sigma : dict
         The noise level per direction the fit weighted by [mm].
+    field_sigma_z, field_prior_z : float or None, str
+        The prior size of the common z field at a grid point [mm] and where it came from: ``"free"``
+        (None: the field takes all that is common to the planes), ``"given"`` or ``"ml"`` (estimated).
     plane_errors : list of dict
         Per plane above the lowest and term (``"z offset"`` [mm], ``"z slope x"``, ``"z slope y"`` [deg],
         ``"x shift"``, ``"y shift"`` [mm], ``"rotation"`` [deg]): the set-up error fitted (``value``, as
@@ -805,7 +824,8 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
                  smoothing: float | str = 0.03, frame_scale: float = 2.0, alternations: int = 3, iterations: int = 1,
                  plane_errors: bool = True, plane_height_sigma: float = 0.003, plane_tilt_sigma: float = 0.002,
                  plane_shift_sigma: float = 0.005, plane_rotation_sigma: float = 0.003,
-                 z_range: tuple[float, float] | None = None, meta: dict | None = None) -> CarriageCompensation:
+                 z_range: tuple[float, float] | None = None, meta: dict | None = None,
+                 field_sigma_z: float | None = None) -> CarriageCompensation:
     """Fit the carriage-space compensation to error maps on two or more planes.
 
     Parameters
@@ -882,6 +902,21 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
     z_range : (lo, hi), optional
         The machine's z range [mm]: planes outside it are refused.
     meta : dict, optional
+    field_sigma_z : float, "ml" or None
+        Prior size of the common z field at each grid point [mm]. None (the default): the field is
+        free and alternated with the tower fits, so it takes everything that is the same on every
+        plane at a grid point. That includes a rail wave whose period divides the plane spacing
+        (paper_like's tower B has one of 100.2 mm: with planes 100 mm apart it looks the same on each),
+        which is then wrong half-way between the planes. Given a size, the field is fitted with the
+        towers as one least-squares problem with that prior, and what the planes cannot tell apart is
+        shared between the field and the towers in proportion to their priors. ``"ml"``: the size
+        estimated from the data (type-II maximum likelihood by EM, one update per Gauss-Newton step;
+        the value in ``fit.field_sigma_z``). It helps where the z field is small beside the towers'
+        errors (paper_like with three planes: the worst mean z between the planes 0.0059 -> 0.0034
+        mm) and costs where the z field is large (strong_bumps, 0.03 mm bumps: 0.0074 -> 0.0081 mm);
+        with two planes it is worse (the pulley harmonics both planes see alike are the field's), so
+        ``fit_volumetric``'s ``"carriage-ml"`` needs three planes or more. docs/volumetric.md,
+        "The common z field's prior", gives the figures.
 
     Returns
     -------
@@ -916,7 +951,7 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
                   xy_tool=xy_tool, z_tool=z_tool, tool=tool, frame_scale=frame_scale, alternations=alternations,
                   iterations=iterations, plane_errors=plane_errors, plane_height_sigma=plane_height_sigma,
                   plane_tilt_sigma=plane_tilt_sigma, plane_shift_sigma=plane_shift_sigma,
-                  plane_rotation_sigma=plane_rotation_sigma, z_range=z_range)
+                  plane_rotation_sigma=plane_rotation_sigma, z_range=z_range, field_sigma_z=field_sigma_z)
         cv = smoothing_scores(planes, nominal, SMOOTHING_CANDIDATES, **kw)
         best = min(cv, key=lambda r: r["score"])["smoothing"]
         comp = fit_carriage(planes, nominal, smoothing=best, meta=meta, **kw)
@@ -925,6 +960,11 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
         return comp
     smoothing = positive(smoothing, "smoothing", unit="mm")
     frame_scale = positive(frame_scale, "frame_scale", unit="mm")
+    if field_sigma_z is not None and not (isinstance(field_sigma_z, str) and field_sigma_z == "ml"):
+        if isinstance(field_sigma_z, str):
+            raise ValueError(f"field_sigma_z={field_sigma_z!r}: give a prior size in mm (a number > 0), 'ml' (its "
+                             "size estimated from the fit) or None (the common z field free)")
+        field_sigma_z = positive(field_sigma_z, "field_sigma_z", unit="mm")
     plane_sigmas = None
     if plane_errors:
         plane_sigmas = (positive(plane_height_sigma, "plane_height_sigma", unit="mm"),
@@ -976,7 +1016,7 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
                          "raise knot_spacing")
     region = _region_of(planes)
     fitter = _Fitter(model, data, lever, smoothing, rotation, residual, planes, frame_scale,
-                     _plane_design(data, planes, region.center, plane_sigmas))
+                     _plane_design(data, planes, region.center, plane_sigmas), field_sigma_z=field_sigma_z)
     fit = fitter.run(alternations, iterations)
     model.region = region
     model._tables = {}
@@ -1139,8 +1179,22 @@ class _Fitter:
     """Gauss-Newton on the tower parameters, alternated with the common field's 2-D fit."""
 
     def __init__(self, model: CarriageModel, data: _Data, lever, smoothing, rotation, residual, planes,
-                 frame_scale, plane_design=None):
+                 frame_scale, plane_design=None, field_sigma_z=None):
         self.frame_scale = frame_scale
+        # The common z field as unknowns of the tower fit (one value per grid point, prior field_sigma_z):
+        # a joint estimate instead of the alternation's, which gives it all that is common to the planes.
+        self.field_sigma_ml = field_sigma_z == "ml"
+        if not np.any(data.axis == 2):
+            field_sigma_z = None                # no z map: no z field
+        elif self.field_sigma_ml:
+            field_sigma_z = 1.0                 # the first step: as good as free; then estimated
+        self.field_sigma_z = field_sigma_z
+        if field_sigma_z is not None:
+            zsel = data.axis == 2
+            groups, zinv = np.unique(data.group[zsel], return_inverse=True)
+            self.z_rows = np.flatnonzero(zsel)
+            self.z_node = zinv.ravel()
+            self.cz = np.zeros(len(groups))
         self.G, self.G_prior, self.G_labels = plane_design if plane_design is not None else (None, None, [])
         self.nu = np.zeros(0 if self.G is None else self.G.shape[1])
         self.m, self.data, self.lever = model, data, lever
@@ -1212,6 +1266,9 @@ class _Fitter:
             pos = pos + np.cross(om, lev)[np.arange(len(pos)), self.data.axis]
         if with_field:
             pos = pos + self.field[self.data.index, self.data.axis]
+        if self.field_sigma_z is not None:
+            pos = pos.copy()
+            pos[self.z_rows] += self.cz[self.z_node]
         if self.G is not None:
             # the planes' set-up errors are in the maps, not in the machine: always part of what is observed
             pos = pos + self.G @ self.nu
@@ -1265,6 +1322,9 @@ class _Fitter:
         if self.residual_scheme is None:
             return a * w
         d = self.data.project(a)
+        if self.field_sigma_z is not None:
+            d = d.copy()
+            d[self.z_rows] = a[self.z_rows]     # the z field is explicit: plain weights
         return d * w + (a - d) * (1.0 / self.frame_scale)
 
     def gauss_newton(self, iterations: int) -> None:
@@ -1275,12 +1335,38 @@ class _Fitter:
             th = self.theta()
             P = self.penalty()
             A = J.T @ J + P
-            step = np.linalg.solve(A, J.T @ r - P @ th)
+            g = J.T @ r - P @ th
+            if self.field_sigma_z is None:
+                step = np.linalg.solve(A, g)
+            else:
+                step, dc = self._joint_step(A, g, J, r)
+                self.cz = self.cz + dc
+                if self.field_sigma_ml:
+                    # type-II maximum likelihood by EM: the prior's variance is the mean of the field's
+                    # posterior second moment (the covariance's diagonal taken from the field's own block)
+                    _, D, _ = self._z_blocks(J)
+                    self.field_sigma_z = float(np.sqrt(np.mean(self.cz ** 2) + np.mean(1.0 / D)))
             self.set_theta(th + step)
             self.iterations += 1
             if np.abs(step).max() < 1e-7:
                 break
         self.sigma = self.noise()
+
+    def _z_blocks(self, J, r=None):
+        w = 1.0 / self.sigma[2]
+        nz = len(self.cz)
+        Jc = csr_matrix((np.full(len(self.z_rows), w), (self.z_rows, self.z_node)), shape=(J.shape[0], nz))
+        D = np.asarray(Jc.power(2).sum(axis=0)).ravel() + 1.0 / self.field_sigma_z ** 2
+        B = np.asarray((Jc.T @ J).T)                             # (n, nz)
+        gc = None if r is None else Jc.T @ r - self.cz / self.field_sigma_z ** 2
+        return B, D, gc
+
+    def _joint_step(self, A, g, J, r):
+        B, D, gc = self._z_blocks(J, r)
+        S = A - (B / D) @ B.T
+        step = np.linalg.solve(S, g - B @ (gc / D))
+        dc = (gc - B.T @ step) / D
+        return step, dc
 
     def noise(self) -> np.ndarray:
         """(3,) noise per direction [mm] from the part of the residual that differs between the planes.
@@ -1341,6 +1427,12 @@ class _Fitter:
             if ok.sum() < 16:
                 self.m.residual[d] = None
                 continue
+            if j == 2 and self.field_sigma_z is not None:
+                zs = np.zeros(len(nodes))
+                zi = inv[self.z_rows]
+                zs[zi] = self.cz[self.z_node]
+                self.m.residual[d] = make_fitter(self.residual_scheme, **kw).fit(nodes[ok], zs[ok])
+                continue
             self.m.residual[d] = make_fitter(self.residual_scheme, **kw).fit(nodes[ok], vals[ok, j])
         self.m._tables = {}
         self._field_from_fitters()
@@ -1348,6 +1440,8 @@ class _Fitter:
     def _field_from_fitters(self) -> None:
         ref, _, _ = self.m.pose(self.data.unique, exact=True)
         self.field = self.m.residual_at(ref[:, :2], exact=True)
+        if self.field_sigma_z is not None:
+            self.field[:, 2] = 0.0           # held by cz
 
     def run(self, alternations: int, iterations: int) -> CarriageFit:
         for _ in range(alternations):
@@ -1364,7 +1458,11 @@ class _Fitter:
         pos_t, *_ = self.predict(with_field=False)
         res_t = data.observed - pos_t
         J = self.split(self.jacobian(ref, extra))
-        cov = np.linalg.inv(J.T @ J + self.penalty())
+        A = J.T @ J + self.penalty()
+        if self.field_sigma_z is not None:
+            B, D, _ = self._z_blocks(J)
+            A = A - (B / D) @ B.T
+        cov = np.linalg.inv(A)
         std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         rms = {d: float(np.sqrt(np.mean(res[data.axis == j] ** 2))) for j, d in enumerate(_DIRS)
                if np.any(data.axis == j)}
@@ -1402,4 +1500,7 @@ class _Fitter:
             pair_difference_std=None if not self.rotation else std[i0 + 3:i0 + 6].tolist(),
             eccentricity=ecc, sigma={d: float(s) for d, s in zip(_DIRS, self.sigma)},
             pulley_separation=self.separation, pulley_aliased=self.aliased,
-            observations=int(len(data.observed)), unknowns=int(self.n))
+            observations=int(len(data.observed)), unknowns=int(self.n) + (0 if self.field_sigma_z is None
+                                                                         else len(self.cz)),
+            field_sigma_z=self.field_sigma_z,
+            field_prior_z=("free" if self.field_sigma_z is None else "ml" if self.field_sigma_ml else "given"))

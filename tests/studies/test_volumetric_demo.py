@@ -57,7 +57,7 @@ def test_schemes_option_reaches_the_volumetric_demo(tmp_path, monkeypatch):
         raise RuntimeError("stop here: only the options are checked")
 
     monkeypatch.setattr(demo_cli, "run_volumetric_demo", fake)
-    assert main(["demo", "--heights", "0,100,200", "--schemes", "carriage, carriage-cv", "--out",
+    assert main(["demo", "--heights", "0,100,200", "--schemes", "carriage, carriage-cv,carriage-ml", "--out",
                  str(tmp_path / "o"), "--no-progress"]) == 2
-    assert seen["schemes"] == ("carriage", "carriage-cv")
+    assert seen["schemes"] == ("carriage", "carriage-cv", "carriage-ml")
     assert seen["heights"] == [0.0, 100.0, 200.0]

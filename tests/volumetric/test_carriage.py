@@ -152,3 +152,24 @@ def test_refusals(twin):
                                               m.rejected, m.flags, m.meta) for d, m in p1.maps.items()})
     with pytest.raises(ValueError, match="same x-y grid"):
         fit_carriage([p0, shifted], world.spec.nominal)
+
+
+def test_beyond_the_fitted_travel_the_towers_follow_their_trend(three):
+    """Past the carriage range fitted, each tower function goes on from its end value with the slope of its
+    least-squares line over the range (a belt's scale, a rail's tilt), not the slope of its last wiggle."""
+    m = three.model
+    for k in range(3):
+        lo, hi = m.q_range[k]
+        inside = np.linspace(lo, np.nextafter(hi, lo), 400)
+        f_in = m.tower_functions(k, inside)
+        above = hi + np.array([5.0, 20.0, 60.0])
+        below = lo - np.array([5.0, 20.0])
+        f_up, f_down = m.tower_functions(k, above), m.tower_functions(k, below)
+        f_hi, f_lo = m.tower_functions(k, [hi]), m.tower_functions(k, [lo])
+        for name in ("axial", "radial", "tangential"):
+            trend = np.polyfit(inside, f_in[name], 1)[0]
+            np.testing.assert_allclose(f_up[name], f_hi[name] + trend * (above - hi), atol=1e-9)
+            np.testing.assert_allclose(f_down[name], f_lo[name] + trend * (below - lo), atol=1e-9)
+            # the end slope differs from the trend on these fitted functions (the test would not see a change)
+            end = (m.tower_functions(k, [hi])[name] - m.tower_functions(k, [hi - 0.5])[name]) / 0.5
+            assert abs(end[0] - trend) > 1e-6, (k, name)
