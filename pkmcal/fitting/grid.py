@@ -21,9 +21,10 @@ Filling the unmeasured nodes (outside the circle, or missing points):
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import NdBSpline, RectBivariateSpline
+from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
+from pkmcal.fitting._bspline import bicubic_eval
 from pkmcal.fitting.base import (NodeArrayFitter, NotFittedError, as_points, check_scheme, format_points,
                                  require_field, residual_stats)
 from pkmcal.fitting.lattice import infer_spacing, lattice_indices
@@ -291,9 +292,19 @@ class BicubicGridFitter(GridFitter):
         # or spacing and matches the clamped fractional coordinates directly.
         self._spline = RectBivariateSpline(np.arange(ni, dtype=float), np.arange(nj, dtype=float),
                                            self.nodes_, kx=3, ky=3, s=0)
+        tx, ty = self._spline.get_knots()
+        self._knots = (tx, ty)
+        self._coeffs = self._spline.get_coeffs().reshape(len(tx) - 4, len(ty) - 4)
 
     def _interp(self, fi: np.ndarray, fj: np.ndarray) -> np.ndarray:
-        return self._spline.ev(fi, fj)
+        # The compiled evaluation (pkmcal.fitting._bspline): equal to the spline's own ``ev`` to rounding,
+        # some 5x faster at 10^6 points (shared 2-core machine, load ~1, 2026-12-21: 0.08-0.12 s for three
+        # fitters stacked against 0.50-0.68 s for three ``ev``).
+        if not hasattr(self, "_coeffs"):      # a fitter unpickled from before the kernel
+            tx, ty = self._spline.get_knots()
+            self._knots = (tx, ty)
+            self._coeffs = self._spline.get_coeffs().reshape(len(tx) - 4, len(ty) - 4)
+        return bicubic_eval(self._knots[0], self._knots[1], self._coeffs, fi, fj)
 
 
 def _same_node_array(fitters) -> bool:
@@ -347,10 +358,12 @@ def predict_stacked(fitters, points) -> np.ndarray:
         fi = np.clip((p[:, 0] - f0.origin[0]) / f0.spacing_ - f0.index_origin_[0], 0, ni - 1)
         fj = np.clip((p[:, 1] - f0.origin[1]) / f0.spacing_ - f0.index_origin_[1], 0, nj - 1)
         if isinstance(f0, BicubicGridFitter):
-            # The splines share their knots (same node array): one B-spline with K coefficient arrays.
+            # The splines share their knots (same node array): one B-spline with K coefficient arrays,
+            # evaluated by the compiled kernel (2-3x faster than scipy's NdBSpline at 10^6 points and a few
+            # splines, the same at 22: tests/fitting/test_bspline_kernel.py checks the values).
             tx, ty = f0._spline.get_knots()
             c = np.stack([f._spline.get_coeffs().reshape(len(tx) - 4, len(ty) - 4) for f in fitters], axis=-1)
-            return NdBSpline((tx, ty), c, 3)(np.column_stack([fi, fj]))
+            return bicubic_eval(tx, ty, c, fi, fj)
         n = np.stack([f.nodes_ for f in fitters], axis=-1)
         i = np.minimum(fi.astype(np.int64), ni - 2)
         j = np.minimum(fj.astype(np.int64), nj - 2)
