@@ -272,6 +272,14 @@ def _axes_positions(fig: Figure) -> np.ndarray:
     return np.asarray(pos, dtype=float).reshape(-1, 4)
 
 
+def _set_axes_positions(fig: Figure, positions: np.ndarray) -> None:
+    """Move every axes (order of :func:`_axes_positions`) to ``positions``, keeping each in the layout."""
+    for ax, bounds in zip(fig.findobj(mpl.axes.Axes), positions):
+        in_layout = ax.get_in_layout()
+        ax.set_position(bounds.tolist(), which="both")
+        ax.set_in_layout(in_layout)  # set_position() takes the axes out of layout
+
+
 _LAYOUT_DECIMALS = 9  # figure-fraction rounding of a settled layout (~1e-6 px at 300 dpi)
 
 
@@ -291,14 +299,32 @@ def _frozen_layout(fig: Figure, max_iter: int = 20, tol: float = 1e-12):
     """
     engine = fig.get_layout_engine()
     if engine is not None and type(engine).__name__ != "PlaceHolderLayoutEngine":
-        before = _axes_positions(fig)
+        # Constrained layout converges linearly (each draw takes about 3/4 off the distance to its
+        # solution on a 3-D figure: 19 draws to 1e-12), so after every two moves the positions jump to
+        # the limit of the sequence (Aitken's extrapolation, per coordinate: Steffensen's method), and
+        # the next draw starts from there. Figure 6 settles in 7 draws instead of 19 (0.7-0.9 s each on
+        # the shared 2-core machine, 2026-12-21) at the same positions to 3e-13.
+        history = [_axes_positions(fig)]
         for _ in range(max_iter):
             fig.draw_without_rendering()
             after = _axes_positions(fig)
-            settled = after.shape == before.shape and np.all(np.abs(after - before) <= tol)
-            before = after
-            if settled:
+            before = history[-1]
+            if after.shape != before.shape:
+                history = [after]
+                continue
+            if np.all(np.abs(after - before) <= tol):
                 break
+            history.append(after)
+            if len(history) >= 3:
+                p0, p1, p2 = history[-3:]
+                d1, d2 = p1 - p0, p2 - p1
+                den = d2 - d1
+                ok = (np.abs(den) > 1e-15) & (np.abs(d2) < np.abs(d1))
+                if ok.any():
+                    limit = p2.copy()
+                    limit[ok] = p2[ok] - d2[ok] ** 2 / den[ok]
+                    _set_axes_positions(fig, limit)
+                    history = [limit]
         fig.set_layout_engine("none")
     else:
         engine = None

@@ -170,6 +170,33 @@ def test_save_figure_reproducible_for_constrained_3d_figure(tmp_path):
     assert fig.get_layout_engine().__class__.__name__ == "ConstrainedLayoutEngine"
 
 
+def test_layout_settles_by_extrapolation_to_the_plain_iterations_positions(monkeypatch):
+    """The settle jumps to the limit of the layout's iteration (Steffensen): fewer draws, same positions."""
+    g = np.arange(-5, 6) * 25.0
+    xx, yy = np.meshgrid(g, g)
+    coarse = np.column_stack([xx.ravel(), yy.ravel()])
+    coarse = coarse[np.hypot(coarse[:, 0], coarse[:, 1]) <= RADIUS]
+    dev = {"x": 0.01 * coarse[:, 0], "y": -0.004 * coarse[:, 1], "z": 1e-5 * (coarse ** 2).sum(axis=1)}
+    # the plain iteration, drawn until the axes stop moving (the settle before the extrapolation)
+    plain = figure_6(coarse, dev, dev, kind="surface")
+    before = plots._axes_positions(plain)
+    for n_plain in range(1, 41):
+        plain.draw_without_rendering()
+        after = plots._axes_positions(plain)
+        if np.abs(after - before).max() <= 1e-12:
+            break
+        before = after
+    fig = figure_6(coarse, dev, dev, kind="surface")
+    draws = []
+    original = Figure.draw_without_rendering
+    monkeypatch.setattr(Figure, "draw_without_rendering", lambda self: (draws.append(1), original(self))[1])
+    with plots._frozen_layout(fig):
+        pass
+    assert len(draws) <= n_plain // 2, (len(draws), n_plain)
+    # the same positions, to the settle's rounding
+    np.testing.assert_allclose(plots._axes_positions(fig), np.round(after, plots._LAYOUT_DECIMALS), atol=2e-9)
+
+
 def test_save_figure_suffix_handling(tmp_path, grid, deviations):
     fig = _map_figure(grid, deviations)
     assert save_figure(fig, tmp_path / "f.png") == [tmp_path / "f.pdf", tmp_path / "f.png"]
