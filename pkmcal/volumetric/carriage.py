@@ -37,6 +37,7 @@ import math
 from typing import Mapping, Sequence
 
 import numpy as np
+from numba import njit
 from scipy.interpolate import BSpline
 from scipy.sparse import csr_matrix
 
@@ -105,36 +106,61 @@ def _rotation(tau, n, b):
 
 
 def _bilinear(table, xy: np.ndarray) -> np.ndarray:
-    """(N, m) values of a lattice table ``(x0, y0, nx, ny, nodes)`` (step ``_R_STEP``, ``nodes`` m flat
-    arrays of the node values, x-major) at (N, 2) points, bilinear; beyond the lattice the edge cells'
-    values.
+    """(N, m) values of a lattice table ``(x0, y0, nx, ny, nodes)`` (step ``_R_STEP``, ``nodes`` an
+    (m, (nx + 1) * (ny + 1)) array of the node values, x-major) at (N, 2) points, bilinear; beyond the
+    lattice the edge cells' values.
 
-    One flat array per component and ``take`` from it: about three times faster at 10^6 scattered
-    points than one gathered row of the cell's 12 corner values (measured on the shared 2-core
-    machine), the table being a quarter of the size (fewer cache misses)."""
+    A compiled loop (numba): 0.05 s of CPU for 10^6 points and 3 components against 0.16 s for the numpy
+    version with one ``take`` per corner and component (same values to rounding; shared 2-core
+    machine, 2026-12-21)."""
     x0, y0, nx, ny, nodes = table
-    u = (xy[:, 0] - x0) * (1.0 / _R_STEP)
-    v = (xy[:, 1] - y0) * (1.0 / _R_STEP)
-    i = np.clip(u.astype(np.intp), 0, nx - 1)
-    j = np.clip(v.astype(np.intp), 0, ny - 1)
-    fx = np.clip(u - i, 0.0, 1.0)
-    fy = np.clip(v - j, 0.0, 1.0)
+    xy = np.ascontiguousarray(xy, dtype=float)
+    return _bilinear_kernel(float(x0), float(y0), int(nx), int(ny), nodes, xy[:, 0].copy(), xy[:, 1].copy(),
+                            1.0 / _R_STEP)
+
+
+@njit(cache=True, nogil=True)
+def _bilinear_kernel(x0, y0, nx, ny, nodes, x, y, inv_step):
+    n = len(x)
+    m = nodes.shape[0]
+    out = np.empty((n, m))
     row = ny + 1
-    idx = i * row + j
-    idx_x = idx + row
-    out = np.empty((len(xy), len(nodes)))
-    for k, t in enumerate(nodes):
-        c00, c01 = t.take(idx), t.take(idx + 1)
-        c10, c11 = t.take(idx_x), t.take(idx_x + 1)
-        a = c00 + fy * (c01 - c00)
-        b = c10 + fy * (c11 - c10)
-        out[:, k] = a + fx * (b - a)
+    for p in range(n):
+        u = (x[p] - x0) * inv_step
+        v = (y[p] - y0) * inv_step
+        # the cell: truncation toward zero within the lattice's range (an infinite coordinate: the edge
+        # cell on its side; NaN: any cell, the value is NaN)
+        if u >= nx - 1:
+            i = nx - 1
+        elif u > 0.0:
+            i = int(u)
+        else:
+            i = 0
+        if v >= ny - 1:
+            j = ny - 1
+        elif v > 0.0:
+            j = int(v)
+        else:
+            j = 0
+        fx = u - i
+        fy = v - j
+        fx = 0.0 if fx < 0.0 else (1.0 if fx > 1.0 else fx)
+        fy = 0.0 if fy < 0.0 else (1.0 if fy > 1.0 else fy)
+        idx = i * row + j
+        for k in range(m):
+            c00 = nodes[k, idx]
+            c01 = nodes[k, idx + 1]
+            c10 = nodes[k, idx + row]
+            c11 = nodes[k, idx + row + 1]
+            a = c00 + fy * (c01 - c00)
+            b = c10 + fy * (c11 - c10)
+            out[p, k] = a + fx * (b - a)
     return out
 
 
 def _node_table(x0: float, y0: float, values: np.ndarray, components=(0, 1, 2)):
     """The lattice table of :func:`_bilinear` from (nx + 1, ny + 1, 3) node values [mm]."""
-    nodes = tuple(np.ascontiguousarray(values[:, :, k]).ravel() for k in components)
+    nodes = np.ascontiguousarray(np.stack([values[:, :, k].ravel() for k in components]))
     return (float(x0), float(y0), values.shape[0] - 1, values.shape[1] - 1, nodes)
 
 
