@@ -146,9 +146,9 @@ def main():
     s3 = summarise(tab3, list(comps3), heights)
     best = best_of(s3, SCHEMES)
     out["planes_3"] = {"heights_mm": [0, 100, 200], "schemes": s3, "best_scheme": best,
-                       "best_scheme_note": "picked by ground truth among the schemes of this run, which favours "
-                                           "it by the verification's noise (its ratios move by ~0.05 between "
-                                           "runs); a user picks without ground truth",
+                       "best_scheme_note": "picked by ground truth among the schemes of this run (one seeded "
+                                           "verification), which favours it by that run's noise; a user picks "
+                                           "without ground truth",
                        "carriage_plane_errors": comps3["carriage"].fit.plane_errors,
                        "carriage_cv_scores": [{"smoothing": r["smoothing"], "score": _r(r["score"], 2),
                                                "per_plane": [_r(p["score"], 2) for p in r["per_plane"]]}
