@@ -346,6 +346,13 @@ def run_volumetric_demo(out, *, machine="paper_like", heights=(0.0, 100.0, 200.0
     if len(hs) < 2:
         raise ValueError(f"--heights: a volumetric calibration needs two or more planes, got {hs}; e.g. "
                          "--heights 0,100,200")
+    three_only = [n for n in schemes if n in ("carriage-cv", "carriage-ml")]
+    if three_only and len(hs) < 3:
+        raise ValueError(f"--schemes: {', '.join(three_only)} {'needs' if len(three_only) == 1 else 'need'} three "
+                         "planes or more (carriage-cv leaves each "
+                         "plane out in turn; carriage-ml's prior would keep from the common field the pulley "
+                         f"harmonics two planes see alike), and --heights gives {len(hs)}; add a plane (e.g. "
+                         "--heights 0,100,200) or use carriage")
     p = dict(PROTOCOLS[protocol])
     if spacing is not None:
         p["spacing"] = positive(spacing, "--spacing", unit="mm", hint="of the calibration grid")

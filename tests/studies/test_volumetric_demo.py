@@ -42,7 +42,9 @@ def test_bad_heights_are_refused_naming_the_option(tmp_path, capsys, heights, wo
 @pytest.mark.parametrize("argv, words", [
     (["--heights", "0,100,200", "--schemes", "carriage,spline9"], "--schemes: spline9; choose among"),
     (["--heights", "0,100,200", "--schemes", ","], "--schemes: no scheme given"),
-    (["--schemes", "carriage"], "give --heights too")])
+    (["--schemes", "carriage"], "give --heights too"),
+    (["--heights", "0,200", "--schemes", "carriage,carriage-ml"], "--schemes: carriage-ml needs three planes"),
+    (["--heights", "0,200", "--schemes", "carriage-cv,carriage-ml"], "carriage-cv, carriage-ml need three")])
 def test_bad_schemes_are_refused_naming_the_option(tmp_path, capsys, argv, words):
     assert main(["demo", *argv, "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     assert words in capsys.readouterr().err
