@@ -938,8 +938,9 @@ def fit_carriage(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, *, knot_sp
         shared between the field and the towers in proportion to their priors. ``"ml"``: the size
         estimated from the data (type-II maximum likelihood by EM, one update per Gauss-Newton step;
         the value in ``fit.field_sigma_z``). It helps where the z field is small beside the towers'
-        errors (paper_like with three planes: the worst mean z between the planes 0.0059 -> 0.0034
-        mm) and costs where the z field is large (strong_bumps, 0.03 mm bumps: 0.0074 -> 0.0081 mm);
+        errors (benchmarks/bench_volumetric.py, paper_like with three planes: the worst mean z over
+        0-200 mm 0.0059 -> 0.0036 mm) and costs where the z field is large (strong_bumps, 0.03 mm
+        bumps: 0.0078 -> 0.0080 mm; warped_frame: y at the top plane 0.013 -> 0.019 mm);
         with two planes it is worse (the pulley harmonics both planes see alike are the field's), so
         ``fit_volumetric``'s ``"carriage-ml"`` needs three planes or more. docs/volumetric.md,
         "The common z field's prior", gives the figures.
