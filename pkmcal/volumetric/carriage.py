@@ -119,6 +119,21 @@ def _bilinear(table, xy: np.ndarray) -> np.ndarray:
                             1.0 / _R_STEP)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _cell(u, cells):
+    """The cell of lattice coordinate u among ``cells`` and the fraction into it, clipped to [0, 1]:
+    truncation toward zero within the lattice's range (an infinite coordinate: the edge cell on its side;
+    NaN: cell 0, the value NaN)."""
+    if u >= cells - 1:
+        i = cells - 1
+    elif u > 0.0:
+        i = int(u)
+    else:
+        i = 0
+    f = u - i
+    return i, 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+
+
 @njit(cache=True, nogil=True)
 def _bilinear_kernel(x0, y0, nx, ny, nodes, x, y, inv_step):
     n = len(x)
@@ -126,26 +141,8 @@ def _bilinear_kernel(x0, y0, nx, ny, nodes, x, y, inv_step):
     out = np.empty((n, m))
     row = ny + 1
     for p in range(n):
-        u = (x[p] - x0) * inv_step
-        v = (y[p] - y0) * inv_step
-        # the cell: truncation toward zero within the lattice's range (an infinite coordinate: the edge
-        # cell on its side; NaN: any cell, the value is NaN)
-        if u >= nx - 1:
-            i = nx - 1
-        elif u > 0.0:
-            i = int(u)
-        else:
-            i = 0
-        if v >= ny - 1:
-            j = ny - 1
-        elif v > 0.0:
-            j = int(v)
-        else:
-            j = 0
-        fx = u - i
-        fy = v - j
-        fx = 0.0 if fx < 0.0 else (1.0 if fx > 1.0 else fx)
-        fy = 0.0 if fy < 0.0 else (1.0 if fy > 1.0 else fy)
+        i, fx = _cell((x[p] - x0) * inv_step, nx)
+        j, fy = _cell((y[p] - y0) * inv_step, ny)
         idx = i * row + j
         for k in range(m):
             c00 = nodes[k, idx]
