@@ -1290,9 +1290,8 @@ class _Fitter:
             pos = pos + np.cross(om, lev)[np.arange(len(pos)), self.data.axis]
         if with_field:
             pos = pos + self.field[self.data.index, self.data.axis]
-        if self.field_sigma_z is not None:
-            pos = pos.copy()
-            pos[self.z_rows] += self.cz[self.z_node]
+            if self.field_sigma_z is not None:
+                pos[self.z_rows] += self.cz[self.z_node]      # the z field, an unknown of the fit
         if self.G is not None:
             # the planes' set-up errors are in the maps, not in the machine: always part of what is observed
             pos = pos + self.G @ self.nu
