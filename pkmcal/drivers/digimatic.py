@@ -650,8 +650,11 @@ class EmulatedDigimatic:
                 return False
             reply = self.answer(fault)
             if reply:
-                send(reply)
+                # recorded before it is written: a client that has read a reply finds it in ``sent``
+                # (after the write, the emulator's thread could still be between the two when the
+                # client has read it and looks)
                 self.sent.append(reply)
+                send(reply)
 
     # ---------------------------------------------------------------- serving
     def serve_pty(self) -> str:
