@@ -300,10 +300,6 @@ class BicubicGridFitter(GridFitter):
         # The compiled evaluation (pkmcal.fitting._bspline): equal to the spline's own ``ev`` to rounding,
         # some 5x faster at 10^6 points (shared 2-core machine, load ~1, 2026-12-21: 0.08-0.12 s for three
         # fitters stacked against 0.50-0.68 s for three ``ev``).
-        if not hasattr(self, "_coeffs"):      # a fitter unpickled from before the kernel
-            tx, ty = self._spline.get_knots()
-            self._knots = (tx, ty)
-            self._coeffs = self._spline.get_coeffs().reshape(len(tx) - 4, len(ty) - 4)
         return bicubic_eval(self._knots[0], self._knots[1], self._coeffs, fi, fj)
 
 
@@ -361,9 +357,8 @@ def predict_stacked(fitters, points) -> np.ndarray:
             # The splines share their knots (same node array): one B-spline with K coefficient arrays,
             # evaluated by the compiled kernel (2-3x faster than scipy's NdBSpline at 10^6 points and a few
             # splines, the same at 22: tests/fitting/test_bspline_kernel.py checks the values).
-            tx, ty = f0._spline.get_knots()
-            c = np.stack([f._spline.get_coeffs().reshape(len(tx) - 4, len(ty) - 4) for f in fitters], axis=-1)
-            return bicubic_eval(tx, ty, c, fi, fj)
+            tx, ty = f0._knots
+            return bicubic_eval(tx, ty, np.stack([f._coeffs for f in fitters], axis=-1), fi, fj)
         n = np.stack([f.nodes_ for f in fitters], axis=-1)
         i = np.minimum(fi.astype(np.int64), ni - 2)
         j = np.minimum(fj.astype(np.int64), nj - 2)
