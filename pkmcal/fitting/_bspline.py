@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["bicubic_eval"]
+__all__ = ["bicubic_eval", "bicubic_eval_pairs"]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -122,6 +122,42 @@ def _eval(tx, ty, cx, ux, cy, uy, c, x, y):
     return out
 
 
+@njit(cache=True, nogil=True)
+def _eval_pairs(tx, ty, cx, ux, cy, uy, c, x, y, k, t):
+    """c: (P, D, nx, ny) coefficients; out[p, d] = (1 - t[p]) S[k[p], d] + t[p] S[k[p] + 1, d]."""
+    n = len(x)
+    m = c.shape[1]
+    out = np.empty((n, m))
+    for p in range(n):
+        xp = x[p]
+        yp = y[p]
+        if not ((xp - xp) == 0.0 and (yp - yp) == 0.0):
+            for d in range(m):
+                out[p, d] = np.nan
+            continue
+        sx, (bx0, bx1, bx2, bx3) = _axis(tx, cx, ux, xp)
+        sy, (by0, by1, by2, by3) = _axis(ty, cy, uy, yp)
+        i0 = sx - 3
+        j0 = sy - 3
+        kp = k[p]
+        tp = t[p]
+        for d in range(m):
+            acc = 0.0
+            for q in range(2):
+                w = 1.0 - tp if q == 0 else tp
+                cc = c[kp + q, d]
+                r0 = by0 * cc[i0, j0] + by1 * cc[i0, j0 + 1] + by2 * cc[i0, j0 + 2] + by3 * cc[i0, j0 + 3]
+                r1 = (by0 * cc[i0 + 1, j0] + by1 * cc[i0 + 1, j0 + 1] + by2 * cc[i0 + 1, j0 + 2]
+                      + by3 * cc[i0 + 1, j0 + 3])
+                r2 = (by0 * cc[i0 + 2, j0] + by1 * cc[i0 + 2, j0 + 1] + by2 * cc[i0 + 2, j0 + 2]
+                      + by3 * cc[i0 + 2, j0 + 3])
+                r3 = (by0 * cc[i0 + 3, j0] + by1 * cc[i0 + 3, j0 + 1] + by2 * cc[i0 + 3, j0 + 2]
+                      + by3 * cc[i0 + 3, j0 + 3])
+                acc += w * (bx0 * r0 + bx1 * r1 + bx2 * r2 + bx3 * r3)
+            out[p, d] = acc
+    return out
+
+
 def _cells(t: np.ndarray):
     """Per unit cell [t0 + i, t0 + i + 1) of whole-number knots: its span and whether the 8 knots about it
     are equally spaced by 1 (the uniform basis applies); empty arrays for other knots."""
@@ -168,3 +204,46 @@ def bicubic_eval(tx, ty, coefficients, x, y) -> np.ndarray:
     out = _eval(tx, ty, cx, ux, cy, uy, np.ascontiguousarray(np.moveaxis(c, 2, 0)), np.ascontiguousarray(x, dtype=float).ravel(),
                 np.ascontiguousarray(y, dtype=float).ravel())
     return out[:, 0] if flat else out
+
+
+def bicubic_eval_pairs(tx, ty, coefficients, x, y, k, t) -> np.ndarray:
+    """Values (N, D) of a linear blend of neighbouring sets of bicubic B-splines with shared knots.
+
+    For point p: ``(1 - t[p]) * S[k[p], d] + t[p] * S[k[p] + 1, d]``, S[j, d] the spline of coefficient set
+    ``coefficients[..., d, j]`` at (x[p], y[p]). A linear blend of P planes weights two planes at each
+    height; evaluating only those two costs 2 / P of evaluating every plane (:func:`bicubic_eval`).
+
+    Parameters
+    ----------
+    tx, ty : 1-D arrays
+        Knot vectors, as :func:`bicubic_eval`'s.
+    coefficients : (len(tx) - 4, len(ty) - 4, D, P) array
+        D quantities (directions) on P >= 2 sets (planes).
+    x, y : (N,) arrays
+    k : (N,) integer array
+        The lower set of each point, 0 <= k <= P - 2.
+    t : (N,) array
+        The upper set's weight (any real: outside [0, 1] the blend extrapolates linearly).
+
+    Returns
+    -------
+    (N, D) ndarray; NaN where x or y is not finite (or t is NaN).
+    """
+    c = np.asarray(coefficients, dtype=float)
+    tx = np.ascontiguousarray(tx, dtype=float)
+    ty = np.ascontiguousarray(ty, dtype=float)
+    if c.ndim != 4 or c.shape[0] != len(tx) - 4 or c.shape[1] != len(ty) - 4 or c.shape[3] < 2:
+        raise ValueError(f"coefficients of shape {c.shape} do not fit knots of {len(tx)} and {len(ty)} "
+                         "as (len(tx) - 4, len(ty) - 4, D, P >= 2)")
+    x = np.ascontiguousarray(x, dtype=float).ravel()
+    y = np.ascontiguousarray(y, dtype=float).ravel()
+    k = np.ascontiguousarray(k, dtype=np.int64).ravel()
+    t = np.ascontiguousarray(t, dtype=float).ravel()
+    if not (len(x) == len(y) == len(k) == len(t)):
+        raise ValueError(f"x, y, k and t must have one value per point, got {len(x)}, {len(y)}, {len(k)}, {len(t)}")
+    if len(k) and (k.min() < 0 or k.max() > c.shape[3] - 2):
+        raise ValueError(f"k must lie in 0..{c.shape[3] - 2} (the lower of two neighbouring sets), "
+                         f"got {k.min()}..{k.max()}")
+    cx, ux = _cells(tx)
+    cy, uy = _cells(ty)
+    return _eval_pairs(tx, ty, cx, ux, cy, uy, np.ascontiguousarray(np.transpose(c, (3, 2, 0, 1))), x, y, k, t)

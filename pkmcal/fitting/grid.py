@@ -20,16 +20,19 @@ Filling the unmeasured nodes (outside the circle, or missing points):
 
 from __future__ import annotations
 
+from functools import lru_cache
+from typing import NamedTuple
+
 import numpy as np
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
-from pkmcal.fitting._bspline import bicubic_eval
+from pkmcal.fitting._bspline import bicubic_eval, bicubic_eval_pairs
 from pkmcal.fitting.base import (NodeArrayFitter, NotFittedError, as_points, check_scheme, format_points,
                                  require_field, residual_stats)
 from pkmcal.fitting.lattice import infer_spacing, lattice_indices
 
-__all__ = ["GridFitter", "BilinearGridFitter", "BicubicGridFitter", "predict_stacked"]
+__all__ = ["GridFitter", "BilinearGridFitter", "BicubicGridFitter", "predict_stacked", "predict_pairs"]
 
 _FILL_NEIGHBOURS = 16
 _FAR_NEIGHBOURS = 4
@@ -138,37 +141,15 @@ class GridFitter(NodeArrayFitter):
 
     def _fill(self, measured: np.ndarray, nodes: np.ndarray, ni: int, nj: int) -> np.ndarray:
         """Values at the unmeasured nodes (flat order), see the class docstring."""
-        grid_i, grid_j = np.divmod(np.arange(ni * nj), nj)
-        known = np.column_stack([grid_i[measured], grid_j[measured]]).astype(float)
-        query = np.column_stack([grid_i[~measured], grid_j[~measured]]).astype(float)
-        out = np.empty(query.shape[0])
-        if query.shape[0] == 0:
+        op = _fill_operator(measured.tobytes(), ni, nj, float(self._fill_reach))
+        out = np.empty(len(op.near))
+        if len(op.near) == 0:
             return out
         known_vals = nodes[measured]
-        k = min(_FILL_NEIGHBOURS, known.shape[0])
-        dist, nn = cKDTree(known).query(query, k=k)
-        near = dist[:, 0] <= self._fill_reach + 1e-9
-        # Local coordinates in node units centred on the node being filled: the
-        # fitted constant term is then the node value and the systems are well scaled.
-        nn_near = nn[near]
-        dx = known[nn_near, 0] - query[near, None, 0]
-        dy = known[nn_near, 1] - query[near, None, 1]
-        A = np.stack([np.ones_like(dx), dx, dy, dx * dx, dx * dy, dy * dy], axis=-1)
-        # Batched pseudo-inverse rather than normal equations: a neighbourhood
-        # that happens to be collinear must degrade gracefully, not raise.
-        out[near] = np.einsum("mk,mk->m", np.linalg.pinv(A)[:, 0, :], known_vals[nn_near])
-        if not near.all():
-            # A quadratic extrapolated further amplifies measurement noise by
-            # ~(distance / neighbourhood size)^2, and the bounding-rectangle
-            # corners of a circle lie ~0.4 radius out. These nodes only matter
-            # for extrapolation, so they continue the nearby values instead.
-            src = np.concatenate([known, query[near]])
-            src_vals = np.concatenate([known_vals, out[near]])
-            kf = min(_FAR_NEIGHBOURS, src.shape[0])
-            d, idx = cKDTree(src).query(query[~near], k=kf)
-            d, idx = d.reshape(-1, kf), idx.reshape(-1, kf)
-            w = 1.0 / d
-            out[~near] = np.einsum("mk,mk->m", w, src_vals[idx]) / w.sum(axis=1)
+        out[op.near] = np.einsum("mk,mk->m", op.near_weights, known_vals[op.near_index])
+        if not op.near.all():
+            src_vals = np.concatenate([known_vals, out[op.near]])
+            out[~op.near] = np.einsum("mk,mk->m", op.far_weights, src_vals[op.far_index]) / op.far_sum
         return out
 
     def _build(self) -> None:
@@ -303,6 +284,59 @@ class BicubicGridFitter(GridFitter):
         return bicubic_eval(self._knots[0], self._knots[1], self._coeffs, fi, fj)
 
 
+class _FillOperator(NamedTuple):
+    near: np.ndarray          # (Q,) bool: unmeasured nodes filled by the local quadratic
+    near_index: np.ndarray    # (Qn, k) their neighbours among the measured nodes
+    near_weights: np.ndarray  # (Qn, k) the quadratic's value at the node as weights of those neighbours
+    far_index: np.ndarray     # (Qf, kf) the far nodes' neighbours among measured + near-filled nodes
+    far_weights: np.ndarray   # (Qf, kf) inverse distances
+    far_sum: np.ndarray       # (Qf,) their sums
+
+
+@lru_cache(maxsize=64)
+def _fill_operator(measured_bytes: bytes, ni: int, nj: int, reach: float) -> _FillOperator:
+    """The fill of unmeasured nodes as weights of the measured ones (it is linear in their values).
+
+    It depends only on which nodes are measured, so the fitters of one lattice (every plane and
+    direction of a session, a volumetric compensation's tables) share it: cached by the mask. A
+    degree-2 polynomial in local node coordinates (batched pseudo-inverse, so that a collinear
+    neighbourhood degrades gracefully instead of raising) through the 16 nearest measured nodes where
+    the nearest is within ``reach`` nodes; beyond, inverse-distance weights of the 4 nearest of the
+    measured and near-filled nodes (a quadratic extrapolated further amplifies measurement noise by
+    ~(distance / neighbourhood size)^2, and the bounding rectangle's corners of a circle lie ~0.4
+    radius out; these nodes only matter for extrapolation, so they continue the nearby values).
+    """
+    measured = np.frombuffer(measured_bytes, dtype=bool)
+    grid_i, grid_j = np.divmod(np.arange(ni * nj), nj)
+    known = np.column_stack([grid_i[measured], grid_j[measured]]).astype(float)
+    query = np.column_stack([grid_i[~measured], grid_j[~measured]]).astype(float)
+    empty_i, empty_f = np.zeros((0, 1), np.int64), np.zeros((0, 1))
+    if query.shape[0] == 0:
+        return _FillOperator(np.zeros(0, bool), empty_i, empty_f, empty_i, empty_f, np.zeros(0))
+    k = min(_FILL_NEIGHBOURS, known.shape[0])
+    dist, nn = cKDTree(known).query(query, k=k)
+    dist, nn = dist.reshape(len(query), k), nn.reshape(len(query), k)
+    near = dist[:, 0] <= reach + 1e-9
+    # Local coordinates in node units centred on the node being filled: the fitted constant term is
+    # then the node value and the systems are well scaled.
+    nn_near = nn[near]
+    dx = known[nn_near, 0] - query[near, None, 0]
+    dy = known[nn_near, 1] - query[near, None, 1]
+    A = np.stack([np.ones_like(dx), dx, dy, dx * dx, dx * dy, dy * dy], axis=-1)
+    near_weights = np.linalg.pinv(A)[:, 0, :] if len(nn_near) else np.zeros((0, k))
+    far_index, far_weights, far_sum = empty_i, empty_f, np.zeros(0)
+    if not near.all():
+        src = np.concatenate([known, query[near]])
+        kf = min(_FAR_NEIGHBOURS, src.shape[0])
+        d, idx = cKDTree(src).query(query[~near], k=kf)
+        far_index, d = idx.reshape(-1, kf), d.reshape(-1, kf)
+        far_weights = 1.0 / d
+        far_sum = far_weights.sum(axis=1)
+    for a in (near, nn_near, near_weights, far_index, far_weights, far_sum):
+        a.setflags(write=False)
+    return _FillOperator(near, nn_near, near_weights, far_index, far_weights, far_sum)
+
+
 def _same_node_array(fitters) -> bool:
     f0 = fitters[0]
     return all(type(f) is type(f0) and f.is_fitted and f.spacing_ == f0.spacing_ and f.origin == f0.origin
@@ -376,3 +410,69 @@ def predict_stacked(fitters, points) -> np.ndarray:
     if ok.any():
         out[ok] = evaluate(pts[ok])
     return out
+
+
+def predict_pairs(fitters, points, k, t) -> np.ndarray:
+    """A linear blend of neighbouring sets of fitters: ``(1 - t) F[k] + t F[k + 1]`` at each point.
+
+    The blend of plane fitters in z weights only the two planes about a target's height; where every
+    fitter is a bicubic grid fitter on one node array, only those two are evaluated
+    (:func:`pkmcal.fitting._bspline.bicubic_eval_pairs`), otherwise every fitter is
+    (:func:`predict_stacked`) and the pairs are combined.
+
+    Parameters
+    ----------
+    fitters : (P, D) nested sequence of Fitter
+        ``fitters[j][d]``: quantity d of set (plane) j; P >= 2.
+    points : (M, 2) array_like
+        x-y positions [mm]; rows with non-finite coordinates give NaN.
+    k : (M,) integer array_like
+        The lower set of each point, 0 <= k <= P - 2.
+    t : (M,) array_like
+        The upper set's weight (outside [0, 1] the blend extrapolates linearly).
+
+    Returns
+    -------
+    (M, D) ndarray [mm]
+
+    Examples
+    --------
+    >>> xy = np.array([[x, y] for x in range(0, 50, 10) for y in range(0, 50, 10)], dtype=float)
+    >>> lo, hi = BicubicGridFitter().fit(xy, 0 * xy[:, 0]), BicubicGridFitter().fit(xy, 1 + 0 * xy[:, 0])
+    >>> np.round(predict_pairs([[lo], [hi]], [[15.0, 25.0], [20.0, 20.0]], [0, 0], [0.25, 1.5]), 6)
+    array([[0.25],
+           [1.5 ]])
+    """
+    grid = [list(row) for row in fitters]
+    if len(grid) < 2 or len({len(row) for row in grid}) != 1 or not grid[0]:
+        raise ValueError(f"fitters must be P >= 2 sets of the same D >= 1 fitters, got sets of "
+                         f"{[len(row) for row in grid]}")
+    pts = as_points(points)
+    kk = np.asarray(k, dtype=np.int64).ravel()
+    tt = np.asarray(t, dtype=float).ravel()
+    n_sets, n_dirs = len(grid), len(grid[0])
+    if not (len(kk) == len(tt) == len(pts)):
+        raise ValueError(f"k and t must have one value per point ({len(pts)}), got {len(kk)} and {len(tt)}")
+    if len(kk) and (kk.min() < 0 or kk.max() > n_sets - 2):
+        raise ValueError(f"k must lie in 0..{n_sets - 2}, got {kk.min()}..{kk.max()}")
+    flat = [f for row in grid for f in row]
+    for i, f in enumerate(flat):
+        if not f.is_fitted:
+            raise NotFittedError(f"fitter {i // n_dirs},{i % n_dirs} ({f.name!r}) is not fitted yet; "
+                                 "call fit(points, values) first")
+    if not (isinstance(flat[0], BicubicGridFitter) and _same_node_array(flat)):
+        v = predict_stacked(flat, pts).reshape(len(pts), n_sets, n_dirs)
+        rows = np.arange(len(pts))
+        return (1.0 - tt)[:, None] * v[rows, kk] + tt[:, None] * v[rows, kk + 1]
+    f0 = flat[0]
+    ni, nj = f0.nodes_.shape
+    with np.errstate(invalid="ignore"):
+        fi = np.clip((pts[:, 0] - f0.origin[0]) / f0.spacing_ - f0.index_origin_[0], 0, ni - 1)
+        fj = np.clip((pts[:, 1] - f0.origin[1]) / f0.spacing_ - f0.index_origin_[1], 0, nj - 1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        all_finite = np.isfinite(np.add.reduce(pts, axis=None))
+    if not all_finite:
+        fi[~np.isfinite(pts).all(axis=1)] = np.nan      # the clip would hold an infinite coordinate at the edge
+    coeffs = np.stack([np.stack([f._coeffs for f in row], axis=-1) for row in grid], axis=-1)
+    tx, ty = f0._knots
+    return bicubic_eval_pairs(tx, ty, coeffs, fi, fj, kk, tt)

@@ -35,7 +35,7 @@ from pkmcal.compensation import Compensation, CompensationFileError, Region
 from pkmcal.errormap import ErrorMap
 from pkmcal.fitting import Fitter, fitter_from_dict, make_fitter
 from pkmcal.fitting import registry
-from pkmcal.fitting.grid import predict_stacked
+from pkmcal.fitting.grid import predict_pairs, predict_stacked
 from pkmcal.fitting.lattice import infer_spacing
 from pkmcal.volumetric.base import PlaneMaps, Volume, VolumetricCompensation, check_planes, register_volumetric
 from pkmcal.workspace import CircularGrid
@@ -88,8 +88,7 @@ def blend_weights(heights, z, blend: str = "linear") -> np.ndarray:
         raise ValueError(f"unknown blend {blend!r}; use one of {', '.join(BLENDS)}")
     w = np.zeros((len(zz), n))
     if blend == "linear":
-        k = np.clip(np.searchsorted(h, zz, side="right") - 1, 0, n - 2)
-        t = (zz - h[k]) / (h[k + 1] - h[k])
+        k, t = _segments(h, zz)
         rows = np.arange(len(zz))
         w[rows, k] = 1.0 - t
         w[rows, k + 1] = t
@@ -104,6 +103,12 @@ def blend_weights(heights, z, blend: str = "linear") -> np.ndarray:
         if mask.any():
             w[mask] = spline(end) + (zz[mask] - end)[:, None] * spline(end, 1)
     return w
+
+
+def _segments(h: np.ndarray, zz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The linear blend's lower plane k (the end pair's beyond the heights) and upper weight t at heights zz."""
+    k = np.clip(np.searchsorted(h, zz, side="right") - 1, 0, len(h) - 2)
+    return k, (zz - h[k]) / (h[k + 1] - h[k])
 
 
 class PlaneBlend:
@@ -169,6 +174,17 @@ class PlaneBlend:
         """
         t = np.asarray(targets, dtype=float)
         c = t.copy() if base is None else np.array(base, dtype=float)
+        if self.blend == "linear":
+            # Two planes weigh at each height: only those two are evaluated (predict_pairs).
+            k, u = _segments(self.heights, t[:, 2])
+            xy = [d for d in "xy" if d in self.directions]
+            if xy:
+                v = predict_pairs([[f[d] for d in xy] for f in self.fitters], t[:, :2], k, u)
+                for i, d in enumerate(xy):
+                    c[:, "xy".index(d)] += v[:, i]
+            if "z" in self.directions:
+                c[:, 2] += predict_pairs([[f["z"]] for f in self.fitters], c[:, :2], k, u)[:, 0]
+            return c
         # In chunks: the planes' values of a chunk are held at once (M x directions x planes).
         for a in range(0, len(t), _CHUNK):
             sl = slice(a, a + _CHUNK)

@@ -149,14 +149,15 @@ def _table_heights(heights: np.ndarray, step: float) -> np.ndarray:
     return np.array(out)
 
 
-def _reachable(model: DeltaModel, nodes: np.ndarray, z: float) -> np.ndarray:
-    """The lattice nodes the model can reach at height z (those beyond the machine's reach dropped)."""
+def _reachable(model: DeltaModel, nodes: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The lattice nodes the model can reach at height z (those beyond the machine's reach dropped), and
+    the model's deviation (K, 3) at them as targets and its z deviation (K,) at them as commanded x-y."""
     keep = np.ones(len(nodes), bool)
     for _ in range(5):
         try:
-            model.deviation(np.column_stack([nodes[keep], np.full(int(keep.sum()), z)]))
-            model.command_at_height(nodes[keep], z)
-            return keep
+            dev = model.deviation(np.column_stack([nodes[keep], np.full(int(keep.sum()), z)]))
+            z_dev = model.z_deviation(nodes[keep], z)
+            return keep, dev, z_dev
         except UnreachableError as exc:
             idx = np.flatnonzero(keep)[exc.indices]
             keep[idx] = False
@@ -264,19 +265,19 @@ def fit_hybrid3d(planes: Sequence[PlaneMaps], nominal: DeltaGeometry, residual: 
     xy_dirs = [d for d in "xy" if d in dirs]
     table_fitters = []
     for z in _table_heights(heights, step):
-        keep = _reachable(model, nodes, float(z))
+        keep, dev, z_dev = _reachable(model, nodes, float(z))
         nd = nodes[keep]
         zz = np.full(len(nd), float(z))
         w = None if res_blend is None else res_blend.weights(zz)
         one = {d: None for d in _DIRECTIONS}
         if xy_dirs:
-            vals = model.deviation(np.column_stack([nd, zz]))[:, :2]
+            vals = dev[:, :2]
             if res_blend is not None:
                 vals = vals + res_blend.values("xy", nd, w)
             for d in xy_dirs:
                 one[d] = make_fitter("bicubic", spacing=spacing, origin=origin).fit(nd, vals[:, "xy".index(d)])
         if "z" in dirs:
-            vals = model.z_deviation(nd, float(z))
+            vals = z_dev
             if res_blend is not None:
                 vals = vals + res_blend.values("z", nd, w)[:, 0]
             one["z"] = make_fitter("bicubic", spacing=spacing, origin=origin).fit(nd, vals)

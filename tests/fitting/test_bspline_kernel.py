@@ -5,8 +5,8 @@ import pytest
 from scipy.interpolate import NdBSpline, RectBivariateSpline
 
 from pkmcal.fitting import make_fitter
-from pkmcal.fitting._bspline import bicubic_eval
-from pkmcal.fitting.grid import predict_stacked
+from pkmcal.fitting._bspline import bicubic_eval, bicubic_eval_pairs
+from pkmcal.fitting.grid import predict_pairs, predict_stacked
 
 
 def _splines(x, y, k, rng):
@@ -85,3 +85,63 @@ def test_bicubic_fitter_and_stacked_prediction_unchanged():
     stacked = predict_stacked(fits, pts)
     np.testing.assert_allclose(stacked, np.column_stack([f.predict(pts) for f in fits]), rtol=0, atol=1e-12,
                                equal_nan=True)
+
+
+def _blend_grid(scheme, n_planes, n_dirs, rng):
+    g = np.array([[x, y] for x in np.arange(-50.0, 51.0, 10.0) for y in np.arange(-40.0, 41.0, 10.0)
+                  if x * x + y * y <= 50.0 ** 2])
+    return [[make_fitter(scheme).fit(g, rng.normal(size=len(g)) + 0.1 * j * g[:, 0] / 50.0) for _ in range(n_dirs)]
+            for j in range(n_planes)]
+
+
+@pytest.mark.parametrize("scheme", ["bicubic", "bilinear"])
+def test_pairs_equal_the_blend_of_every_fitter(scheme):
+    """predict_pairs (the compiled pair kernel for bicubic fitters, the general route for others) equals
+    (1 - t) F[k] + t F[k + 1] from each fitter's own predict, t inside and outside [0, 1]."""
+    rng = np.random.default_rng(11)
+    grid = _blend_grid(scheme, 4, 2, rng)
+    pts = rng.uniform(-60.0, 60.0, (3000, 2))
+    pts[:2] = [[np.nan, 0.0], [0.0, np.inf]]
+    k = rng.integers(0, 3, len(pts))
+    t = rng.uniform(-0.5, 1.5, len(pts))
+    t[2] = np.nan
+    own = np.stack([np.column_stack([f.predict(pts) for f in row]) for row in grid], axis=1)  # (M, P, D)
+    rows = np.arange(len(pts))
+    want = (1 - t)[:, None] * own[rows, k] + t[:, None] * own[rows, k + 1]
+    got = predict_pairs(grid, pts, k, t)
+    assert got.shape == (len(pts), 2)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12, equal_nan=True)
+    assert np.isnan(got[:3]).all() and np.isfinite(got[3:]).all()
+
+
+def test_pair_kernel_equals_two_evaluations_and_refuses_bad_input():
+    rng = np.random.default_rng(12)
+    x, y = np.arange(9, dtype=float), np.arange(7, dtype=float)
+    sp = _splines(x, y, 6, rng)
+    tx, ty = sp[0].get_knots()
+    c = np.stack([s.get_coeffs().reshape(len(tx) - 4, len(ty) - 4) for s in sp], axis=-1).reshape(
+        len(tx) - 4, len(ty) - 4, 2, 3)                      # 2 quantities on 3 sets
+    px, py = _points(x, y, 2000, rng, margin=1.0)
+    k = rng.integers(0, 2, len(px))
+    t = rng.uniform(0.0, 1.0, len(px))
+    every = np.stack([bicubic_eval(tx, ty, c[:, :, :, j], px, py) for j in range(3)], axis=1)   # (N, 3, 2)
+    rows = np.arange(len(px))
+    want = (1 - t)[:, None] * every[rows, k] + t[:, None] * every[rows, k + 1]
+    np.testing.assert_allclose(bicubic_eval_pairs(tx, ty, c, px, py, k, t), want, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="0..1"):
+        bicubic_eval_pairs(tx, ty, c, px[:3], py[:3], [0, 2, 1], t[:3])
+    with pytest.raises(ValueError, match="one value per point"):
+        bicubic_eval_pairs(tx, ty, c, px[:3], py[:3], [0, 1], t[:3])
+    with pytest.raises(ValueError, match="P >= 2"):
+        bicubic_eval_pairs(tx, ty, c[:, :, :, :1], px[:3], py[:3], [0, 0, 0], t[:3])
+
+
+def test_predict_pairs_refuses_bad_sets():
+    grid = _blend_grid("bicubic", 2, 1, np.random.default_rng(13))
+    with pytest.raises(ValueError, match="P >= 2 sets"):
+        predict_pairs(grid[:1], [[0.0, 0.0]], [0], [0.5])
+    with pytest.raises(ValueError, match="k must lie in 0..0"):
+        predict_pairs(grid, [[0.0, 0.0]], [1], [0.5])
+    unfitted = make_fitter("bicubic")
+    with pytest.raises(Exception, match="not fitted"):
+        predict_pairs([grid[0], [unfitted]], [[0.0, 0.0]], [0], [0.5])

@@ -230,3 +230,22 @@ def test_predict_stacked_equals_each_fitter(scheme, paper_planes):
     mixed = fitters[:2] + [make_fitter("cubic").fit(xy[10:60], np.arange(50.0))]
     np.testing.assert_allclose(predict_stacked(mixed, xy[:20]),
                                np.column_stack([f.predict(xy[:20]) for f in mixed]), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("scheme", ["bicubic", "bilinear"])
+def test_linear_blend_evaluates_two_planes_as_the_weights_do(scheme, paper_planes):
+    """The linear blend's compensation looks up only the two planes about each height (predict_pairs):
+    the same commands as the sum over every plane with blend_weights, eq. 11's order (x-y at the target,
+    z at the compensated x-y), inside, between and beyond the planes, NaN rows kept."""
+    comp = fit_blend(list(paper_planes.values()), scheme, "linear")
+    pb = comp.blend
+    rng = np.random.default_rng(4)
+    t = np.column_stack([rng.uniform(-120, 120, (3000, 2)), rng.uniform(-30, 230, 3000)])
+    t[:3] = [[np.nan, 0.0, 50.0], [0.0, 0.0, np.nan], [10.0, 10.0, 100.0]]
+    w = blend_weights(pb.heights, t[:, 2], "linear")
+    want = t.copy()
+    want[:, :2] += pb.values("xy", t[:, :2], w)
+    want[:, 2] += pb.values("z", want[:, :2], w)[:, 0]
+    got = pb.compensate(t)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12, equal_nan=True)
+    assert np.isnan(got[0]).all() and np.isnan(got[1, 2]) and np.isfinite(got[2:]).all()
