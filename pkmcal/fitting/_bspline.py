@@ -12,6 +12,8 @@ polynomials, as scipy's do. Non-finite coordinates give NaN.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from numba import njit
 
@@ -159,6 +161,19 @@ def _eval_pairs(tx, ty, cx, ux, cy, uy, c, x, y, k, t):
 
 
 def _cells(t: np.ndarray):
+    """:func:`_cell_tables` of knots ``t``, cached by their bytes (one lattice's fitters share them)."""
+    return _cached_cells(np.ascontiguousarray(t, dtype=float).tobytes())
+
+
+@lru_cache(maxsize=64)
+def _cached_cells(knots: bytes):
+    span, uniform = _cell_tables(np.frombuffer(knots, dtype=float))
+    span.setflags(write=False)
+    uniform.setflags(write=False)
+    return span, uniform
+
+
+def _cell_tables(t: np.ndarray):
     """Per unit cell [t0 + i, t0 + i + 1) of whole-number knots: its span and whether the 8 knots about it
     are equally spaced by 1 (the uniform basis applies); empty arrays for other knots."""
     empty = (np.zeros(0, np.int64), np.zeros(0, np.bool_))

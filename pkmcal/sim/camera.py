@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from pkmcal.common.checks import finite_vector, non_negative, positive, whole
 from pkmcal.vision.intrinsics import UNDISTORT_CRITERIA, Intrinsics
@@ -386,19 +387,31 @@ def raster_for(spec: CameraSpec) -> Raster:
     return Raster(spec)
 
 
-def _square_wave(t: np.ndarray, k: float, tmp: np.ndarray) -> np.ndarray:
-    """In place: the +-1 square wave of the phase ``t`` [periods, offset by a
-    quarter period], box-filtered: each edge is a linear ramp 2/k periods wide,
-    which is exactly a pixel footprint's average over a straight edge."""
-    np.floor(t, out=tmp)
-    t -= tmp
-    t -= 0.5
-    np.abs(t, out=t)                    # |frac - 1/2|: 1/4 at the edges, 0 and 1/2 at square centres
-    t *= -k
-    t += 0.25 * k
-    np.minimum(t, 1.0, out=t)
-    np.maximum(t, -1.0, out=t)
-    return t
+@njit(cache=True, nogil=True, inline="always")
+def _wave(x, neg_k, quarter_k):
+    """The +-1 square wave of the phase ``x`` [periods, offset by a quarter period], box-filtered: each
+    edge is a linear ramp 2/k periods wide (``neg_k`` = -k, ``quarter_k`` = k/4), which is exactly a pixel
+    footprint's average over a straight edge. float32 in and out, each step rounded as numpy rounds it (the
+    float32 steps in float32, the products with the float64 slope in float64, then to float32)."""
+    x = x - np.float32(np.floor(x))
+    x = abs(x - np.float32(0.5))
+    x = np.float32(np.float64(x) * neg_k)
+    x = np.float32(np.float64(x) + quarter_k)
+    if x > 1.0:
+        x = np.float32(1.0)
+    if x < -1.0:
+        x = np.float32(-1.0)
+    return x
+
+
+@njit(cache=True, nogil=True)
+def _checker(tu, tv, neg_ku, quarter_ku, neg_kv, quarter_kv, scale, bias):
+    """In place in ``tu`` (flat float32): ``_wave(tu) * _wave(tv) * scale + bias``, in one
+    pass instead of eleven array passes; float32 ``scale`` and ``bias`` (numpy's float32 steps with Python
+    float scalars): equal to the numpy steps bit for bit (tests/sim/test_camera_kernel.py)."""
+    for i in range(tu.size):
+        r = _wave(tu[i], neg_ku, quarter_ku) * _wave(tv[i], neg_kv, quarter_kv)
+        tu[i] = r * scale + bias
 
 
 def _soft_inside(x: np.ndarray, lo: float, hi: float, width: float) -> np.ndarray:
@@ -465,13 +478,13 @@ def _reflectance(raster: Raster, board: BoardSpec, board_from_norm: np.ndarray):
         hu, hv = 0.5 * footprint[0], 0.5 * footprint[1]
         np.clip(tu, (hu - ou) / period + 0.25, (lu - hu - ou) / period + 0.25, out=tu)
         np.clip(tv, (hv - ov) / period + 0.25, (lv - hv - ov) / period + 0.25, out=tv)
-    tmp = np.empty_like(tu)
-    # a box-filtered edge ramps over one footprint: slope 2 / footprint in units of S per mm
-    _square_wave(tu, 4.0 * s / max(footprint[0], 1e-9), tmp)
-    _square_wave(tv, 4.0 * s / max(footprint[1], 1e-9), tmp)
-    tu *= tv                            # +1 on white (i + j even), -1 on black
-    tu *= 0.5 * (white - black)
-    tu += 0.5 * (white + black)
+    # a box-filtered edge ramps over one footprint: slope 2 / footprint in units of S per mm; the product
+    # of the two waves is +1 on white (i + j even), -1 on black (_wave, compiled in one pass)
+    ku = np.float64(4.0 * s / max(footprint[0], 1e-9))
+    kv = np.float64(4.0 * s / max(footprint[1], 1e-9))
+    tu = np.ascontiguousarray(tu)
+    _checker(tu.reshape(-1), np.ascontiguousarray(tv).reshape(-1), -ku, 0.25 * ku, -kv, 0.25 * kv,
+             np.float32(0.5 * (white - black)), np.float32(0.5 * (white + black)))
     refl = tu
     if edges:
         m = board.margin
