@@ -987,35 +987,64 @@ class _Problem:
         key, solved = self._solved
         if key != self._point_key(ug, ud):
             solved = None
+        # The commands that solve each inner problem at this point; the derivatives by the parameters of
+        # the positions they reach, for all those groups in one pass (per point, so the same values as
+        # group by group, at a fraction of the calls).
+        live = [gi for gi, ((_, fixed, _, _), _) in enumerate(self._groups) if not fixed]
+        commands = {}
+        for gi in live:
+            if solved is None:
+                self._evaluate_group(gi, model0)
+                commands[gi] = self._warm[gi]
+            else:
+                commands[gi] = solved[gi]
+        if live:
+            c_all = np.concatenate([commands[gi] for gi in live])
+            q_all = carriages_from_position(self.nominal, c_all)
+            p_all, _, G_all = position_jacobians(model0.geometry, q_all)
+            dphi_all = _model_jacobian(G_all, p_all, model0.datum) @ TD
+            ends = np.cumsum([len(commands[gi]) for gi in live])
+            starts = np.concatenate([[0], ends[:-1]])
+            at = {gi: slice(int(a), int(b)) for gi, a, b in zip(live, starts, ends)}
+            # The derivative of position by command, per kind of inner problem, one pass per kind.
+            by_kind: dict[str, list[int]] = {}
+            for gi in live:
+                kind, _, height, _ = self._groups[gi][0]
+                by_kind.setdefault("forward" if kind == "forward" else
+                                   "physical" if height == "physical" else "commanded", []).append(gi)
+            dcs = {}
+            for kname, gis in by_kind.items():
+                idx = np.concatenate([np.arange(at[gi].start, at[gi].stop) for gi in gis])
+                if kname == "forward":
+                    d = _command_jacobian(model0, c_all[idx], q_all[idx], None)
+                elif kname == "physical":
+                    d = _command_jacobian(model0, c_all[idx], q_all[idx], p_all[idx])
+                else:
+                    d = model0.command_jacobian(c_all[idx])
+                offset = 0
+                for gi in gis:
+                    n = at[gi].stop - at[gi].start
+                    dcs[gi] = d[offset:offset + n]
+                    offset += n
         blocks = []
         for gi, ((kind, fixed, height, z), pts) in enumerate(self._groups):
             if fixed:
                 blocks.append(-(model0.parameter_jacobian(self._q[gi]) @ TD))
                 continue
-            # The commands that solve this group's inner problem at this point.
-            if solved is None:
-                self._evaluate_group(gi, model0)
-                c = self._warm[gi]
-            else:
-                c = solved[gi]
-            q = carriages_from_position(self.nominal, c)
-            p, _, G = position_jacobians(model0.geometry, q)
-            dphi = _model_jacobian(G, p, model0.datum) @ TD
+            dphi, dc = dphi_all[at[gi]], dcs[gi]
             if kind == "forward":
                 # c_z solves phi_z(c) = z: dc_z = -dphi_z / (d phi_z / d c_z); dphi/dc = R (dg/dq) (dh/dr).
-                dc = _command_jacobian(model0, c, q, None)
                 self._gain[gi] = 1.0 / dc[:, 2, 2]
                 dcz = -dphi[:, 2, :] / dc[:, 2, 2][:, None]
                 blocks.append(-(dphi + dc[:, :, 2][:, :, None] * dcz[:, None, :]))
             elif height == "physical":
                 # c solves phi(c) = target: dc = -(dphi/dc)^-1 dphi.
-                self._gain[gi] = _command_jacobian(model0, c, q, p)
+                self._gain[gi] = dc
                 out = -(self._gain[gi] @ dphi)
                 out[:, 2, :] = 0.0
                 blocks.append(out)
             else:
                 # c_xy solves phi_xy(c_xy, c_z) = target at fixed c_z: the 2 x 2 block's inverse.
-                dc = model0.command_jacobian(c)
                 a, b, e, f = dc[:, 0, 0], dc[:, 0, 1], dc[:, 1, 0], dc[:, 1, 1]
                 det = a * f - b * e
                 out = np.zeros_like(dphi)
