@@ -95,6 +95,27 @@ def _axis(t, cell_span, cell_uniform, x):
     return s, _basis4(t, s, x)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _tensor(cc, i0, j0, bx0, bx1, bx2, bx3, by0, by1, by2, by3):
+    """The 4 x 4 coefficients of ``cc`` (nx, ny) from (i0, j0) weighted by the basis products."""
+    r0 = by0 * cc[i0, j0] + by1 * cc[i0, j0 + 1] + by2 * cc[i0, j0 + 2] + by3 * cc[i0, j0 + 3]
+    r1 = by0 * cc[i0 + 1, j0] + by1 * cc[i0 + 1, j0 + 1] + by2 * cc[i0 + 1, j0 + 2] + by3 * cc[i0 + 1, j0 + 3]
+    r2 = by0 * cc[i0 + 2, j0] + by1 * cc[i0 + 2, j0 + 1] + by2 * cc[i0 + 2, j0 + 2] + by3 * cc[i0 + 2, j0 + 3]
+    r3 = by0 * cc[i0 + 3, j0] + by1 * cc[i0 + 3, j0 + 1] + by2 * cc[i0 + 3, j0 + 2] + by3 * cc[i0 + 3, j0 + 3]
+    return bx0 * r0 + bx1 * r1 + bx2 * r2 + bx3 * r3
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _point(tx, ty, cx, ux, cy, uy, xp, yp):
+    """Whether (xp, yp) is finite, the first coefficient indices of its spans, and the 4 basis values per
+    axis (zeros when not finite: inf - inf and nan - nan are nan)."""
+    if not ((xp - xp) == 0.0 and (yp - yp) == 0.0):
+        return False, 0, 0, (0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0)
+    sx, bx = _axis(tx, cx, ux, xp)
+    sy, by = _axis(ty, cy, uy, yp)
+    return True, sx - 3, sy - 3, bx, by
+
+
 @njit(cache=True, nogil=True)
 def _eval(tx, ty, cx, ux, cy, uy, c, x, y):
     """c: (K, nx, ny) coefficients."""
@@ -102,25 +123,9 @@ def _eval(tx, ty, cx, ux, cy, uy, c, x, y):
     m = c.shape[0]
     out = np.empty((n, m))
     for p in range(n):
-        xp = x[p]
-        yp = y[p]
-        if not ((xp - xp) == 0.0 and (yp - yp) == 0.0):   # not finite (inf - inf and nan are nan)
-            for k in range(m):
-                out[p, k] = np.nan
-            continue
-        sx, (bx0, bx1, bx2, bx3) = _axis(tx, cx, ux, xp)
-        sy, (by0, by1, by2, by3) = _axis(ty, cy, uy, yp)
-        i0 = sx - 3
-        j0 = sy - 3
+        ok, i0, j0, (bx0, bx1, bx2, bx3), (by0, by1, by2, by3) = _point(tx, ty, cx, ux, cy, uy, x[p], y[p])
         for k in range(m):
-            r0 = by0 * c[k, i0, j0] + by1 * c[k, i0, j0 + 1] + by2 * c[k, i0, j0 + 2] + by3 * c[k, i0, j0 + 3]
-            r1 = (by0 * c[k, i0 + 1, j0] + by1 * c[k, i0 + 1, j0 + 1] + by2 * c[k, i0 + 1, j0 + 2]
-                  + by3 * c[k, i0 + 1, j0 + 3])
-            r2 = (by0 * c[k, i0 + 2, j0] + by1 * c[k, i0 + 2, j0 + 1] + by2 * c[k, i0 + 2, j0 + 2]
-                  + by3 * c[k, i0 + 2, j0 + 3])
-            r3 = (by0 * c[k, i0 + 3, j0] + by1 * c[k, i0 + 3, j0 + 1] + by2 * c[k, i0 + 3, j0 + 2]
-                  + by3 * c[k, i0 + 3, j0 + 3])
-            out[p, k] = bx0 * r0 + bx1 * r1 + bx2 * r2 + bx3 * r3
+            out[p, k] = _tensor(c[k], i0, j0, bx0, bx1, bx2, bx3, by0, by1, by2, by3) if ok else np.nan
     return out
 
 
@@ -131,32 +136,16 @@ def _eval_pairs(tx, ty, cx, ux, cy, uy, c, x, y, k, t):
     m = c.shape[1]
     out = np.empty((n, m))
     for p in range(n):
-        xp = x[p]
-        yp = y[p]
-        if not ((xp - xp) == 0.0 and (yp - yp) == 0.0):
-            for d in range(m):
-                out[p, d] = np.nan
-            continue
-        sx, (bx0, bx1, bx2, bx3) = _axis(tx, cx, ux, xp)
-        sy, (by0, by1, by2, by3) = _axis(ty, cy, uy, yp)
-        i0 = sx - 3
-        j0 = sy - 3
+        ok, i0, j0, (bx0, bx1, bx2, bx3), (by0, by1, by2, by3) = _point(tx, ty, cx, ux, cy, uy, x[p], y[p])
         kp = k[p]
         tp = t[p]
         for d in range(m):
-            acc = 0.0
-            for q in range(2):
-                w = 1.0 - tp if q == 0 else tp
-                cc = c[kp + q, d]
-                r0 = by0 * cc[i0, j0] + by1 * cc[i0, j0 + 1] + by2 * cc[i0, j0 + 2] + by3 * cc[i0, j0 + 3]
-                r1 = (by0 * cc[i0 + 1, j0] + by1 * cc[i0 + 1, j0 + 1] + by2 * cc[i0 + 1, j0 + 2]
-                      + by3 * cc[i0 + 1, j0 + 3])
-                r2 = (by0 * cc[i0 + 2, j0] + by1 * cc[i0 + 2, j0 + 1] + by2 * cc[i0 + 2, j0 + 2]
-                      + by3 * cc[i0 + 2, j0 + 3])
-                r3 = (by0 * cc[i0 + 3, j0] + by1 * cc[i0 + 3, j0 + 1] + by2 * cc[i0 + 3, j0 + 2]
-                      + by3 * cc[i0 + 3, j0 + 3])
-                acc += w * (bx0 * r0 + bx1 * r1 + bx2 * r2 + bx3 * r3)
-            out[p, d] = acc
+            if not ok:
+                out[p, d] = np.nan
+                continue
+            lo = _tensor(c[kp, d], i0, j0, bx0, bx1, bx2, bx3, by0, by1, by2, by3)
+            hi = _tensor(c[kp + 1, d], i0, j0, bx0, bx1, bx2, bx3, by0, by1, by2, by3)
+            out[p, d] = (1.0 - tp) * lo + tp * hi
     return out
 
 
