@@ -998,38 +998,45 @@ class _Problem:
                 commands[gi] = self._warm[gi]
             else:
                 commands[gi] = solved[gi]
-        if live:
-            c_all = np.concatenate([commands[gi] for gi in live])
-            q_all = carriages_from_position(self.nominal, c_all)
-            p_all, _, G_all = position_jacobians(model0.geometry, q_all)
-            dphi_all = _model_jacobian(G_all, p_all, model0.datum) @ TD
-            ends = np.cumsum([len(commands[gi]) for gi in live])
-            starts = np.concatenate([[0], ends[:-1]])
-            at = {gi: slice(int(a), int(b)) for gi, a, b in zip(live, starts, ends)}
-            # The derivative of position by command, per kind of inner problem, one pass per kind.
-            by_kind: dict[str, list[int]] = {}
-            for gi in live:
-                kind, _, height, _ = self._groups[gi][0]
-                by_kind.setdefault("forward" if kind == "forward" else
-                                   "physical" if height == "physical" else "commanded", []).append(gi)
-            dcs = {}
-            for kname, gis in by_kind.items():
-                idx = np.concatenate([np.arange(at[gi].start, at[gi].stop) for gi in gis])
-                if kname == "forward":
-                    d = _command_jacobian(model0, c_all[idx], q_all[idx], None)
-                elif kname == "physical":
-                    d = _command_jacobian(model0, c_all[idx], q_all[idx], p_all[idx])
-                else:
-                    d = model0.command_jacobian(c_all[idx])
-                offset = 0
-                for gi in gis:
-                    n = at[gi].stop - at[gi].start
-                    dcs[gi] = d[offset:offset + n]
-                    offset += n
+        # The carriages of every group (fixed ones: held; the others: of the commands that solve their
+        # inner problem), then the positions' derivatives by the parameters for all of them in one pass.
+        q_live = carriages_from_position(self.nominal, np.concatenate([commands[gi] for gi in live])) if live else None
+        qs, offset = {}, 0
+        for gi, ((_, fixed, _, _), _) in enumerate(self._groups):
+            if fixed:
+                qs[gi] = self._q[gi]
+            else:
+                qs[gi] = q_live[offset:offset + len(commands[gi])]
+                offset += len(commands[gi])
+        q_all = np.concatenate([qs[gi] for gi in range(len(self._groups))])
+        p_all, _, G_all = position_jacobians(model0.geometry, q_all)
+        dphi_all = _model_jacobian(G_all, p_all, model0.datum) @ TD
+        ends = np.cumsum([len(qs[gi]) for gi in range(len(self._groups))])
+        at = {gi: slice(int(b - len(qs[gi])), int(b)) for gi, b in enumerate(ends)}
+        # The derivative of position by command, per kind of inner problem, one pass per kind.
+        by_kind: dict[str, list[int]] = {}
+        for gi in live:
+            kind, _, height, _ = self._groups[gi][0]
+            by_kind.setdefault("forward" if kind == "forward" else
+                               "physical" if height == "physical" else "commanded", []).append(gi)
+        dcs = {}
+        for kname, gis in by_kind.items():
+            c_k = np.concatenate([commands[gi] for gi in gis])
+            q_k = np.concatenate([qs[gi] for gi in gis])
+            if kname == "forward":
+                d = _command_jacobian(model0, c_k, q_k, None)
+            elif kname == "physical":
+                d = _command_jacobian(model0, c_k, q_k, np.concatenate([p_all[at[gi]] for gi in gis]))
+            else:
+                d = model0.command_jacobian(c_k)
+            offset = 0
+            for gi in gis:
+                dcs[gi] = d[offset:offset + len(commands[gi])]
+                offset += len(commands[gi])
         blocks = []
         for gi, ((kind, fixed, height, z), pts) in enumerate(self._groups):
             if fixed:
-                blocks.append(-(model0.parameter_jacobian(self._q[gi]) @ TD))
+                blocks.append(-dphi_all[at[gi]])
                 continue
             dphi, dc = dphi_all[at[gi]], dcs[gi]
             if kind == "forward":
