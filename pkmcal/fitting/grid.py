@@ -156,11 +156,15 @@ class GridFitter(NodeArrayFitter):
         """Prepare evaluation after ``nodes_`` is set (fit or from_dict)."""
 
     def _evaluate(self, pts: np.ndarray) -> np.ndarray:
-        # Fractional node coordinates, clamped to the node rectangle: edge values are held.
+        return self._interp(*self._fractional_nodes(pts))
+
+    def _fractional_nodes(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fractional node coordinates of (N, 2) points, clamped to the node rectangle (edge values are
+        held); shared by the fitters of one node array (:func:`predict_stacked`, :func:`predict_pairs`)."""
+        ni, nj = self.nodes_.shape
         fi = (pts[:, 0] - self.origin[0]) / self.spacing_ - self.index_origin_[0]
         fj = (pts[:, 1] - self.origin[1]) / self.spacing_ - self.index_origin_[1]
-        ni, nj = self.nodes_.shape
-        return self._interp(np.clip(fi, 0, ni - 1), np.clip(fj, 0, nj - 1))
+        return np.clip(fi, 0, ni - 1), np.clip(fj, 0, nj - 1)
 
     def _interp(self, fi: np.ndarray, fj: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -385,8 +389,7 @@ def predict_stacked(fitters, points) -> np.ndarray:
     ni, nj = f0.nodes_.shape
 
     def evaluate(p: np.ndarray) -> np.ndarray:
-        fi = np.clip((p[:, 0] - f0.origin[0]) / f0.spacing_ - f0.index_origin_[0], 0, ni - 1)
-        fj = np.clip((p[:, 1] - f0.origin[1]) / f0.spacing_ - f0.index_origin_[1], 0, nj - 1)
+        fi, fj = f0._fractional_nodes(p)
         if isinstance(f0, BicubicGridFitter):
             # The splines share their knots (same node array): one B-spline with K coefficient arrays,
             # evaluated by the compiled kernel (2-3x faster than scipy's NdBSpline at 10^6 points and a few
@@ -465,10 +468,8 @@ def predict_pairs(fitters, points, k, t) -> np.ndarray:
         rows = np.arange(len(pts))
         return (1.0 - tt)[:, None] * v[rows, kk] + tt[:, None] * v[rows, kk + 1]
     f0 = flat[0]
-    ni, nj = f0.nodes_.shape
     with np.errstate(invalid="ignore"):
-        fi = np.clip((pts[:, 0] - f0.origin[0]) / f0.spacing_ - f0.index_origin_[0], 0, ni - 1)
-        fj = np.clip((pts[:, 1] - f0.origin[1]) / f0.spacing_ - f0.index_origin_[1], 0, nj - 1)
+        fi, fj = f0._fractional_nodes(pts)
     with np.errstate(invalid="ignore", over="ignore"):
         all_finite = np.isfinite(np.add.reduce(pts, axis=None))
     if not all_finite:
