@@ -11,7 +11,6 @@ Protocol (issue 11), every scheme on the same measured planes and the same verif
 - schemes: the per-plane blend (linear, cubic), the carriage-space scheme (with each plane's set-up errors
   fitted, its default), the same with its smoothing chosen by leaving each plane out ("carriage-cv"), the
   same with the common z field's prior size estimated from the data ("carriage-ml"), the
-  same with the common z field's prior size estimated from the data ("carriage-ml"), the
   hybrid (geometry from all planes plus blended residuals), the single-plane calibration of the lowest plane (the paper's
   method), the single-plane oracle (the exact inverse of the lowest plane as a 2-D compensation: the
   best any single-plane calibration can do) and the 3-D oracle (the noise floor);
