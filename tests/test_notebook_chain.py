@@ -6,8 +6,8 @@ A temporary copy of the notebooks (with ``data/`` and ``examples/`` linked besid
 03's x-y session was scanned with 02's z session and processed with 01's intrinsics, 04 reviewed
 03's session (its images kept, cropped in smoke mode), and 05 to 07 ran on them.
 
-It took 818 s when measured (2026-12-20, the project's shared machine, 2 cores of an AMD EPYC at load
-average 11 to 13), so it runs only when asked for:
+It took 240 s on 2026-12-21 (the project's shared machine, 2 cores of an AMD EPYC, load average 2.6 to
+3.4) and 818 s on 2026-12-20 at load average 11 to 13, so it runs only when asked for:
 ``PKMCAL_NOTEBOOK_CHAIN=1 python -m pytest tests/test_notebook_chain.py``.
 """
 
@@ -31,7 +31,7 @@ CHAIN = ["01_camera_intrinsics", "02_z_measurement", "03_xy_measurement", "04_im
 LAST_RUN = CHAIN[2:]
 
 pytestmark = pytest.mark.skipif(os.environ.get("PKMCAL_NOTEBOOK_CHAIN", "") in ("", "0"),
-                                reason="runs notebooks 01 to 07 in a row (818 s on a loaded 2-core machine); set "
+                                reason="runs notebooks 01 to 07 in a row (240-818 s on a shared 2-core machine); set "
                                        "PKMCAL_NOTEBOOK_CHAIN=1 to run it")
 
 
