@@ -28,6 +28,8 @@ Protocol (issue 11), every scheme on the same measured planes and the same verif
   laser's calibration, before and after the compensation is told the tool's offset;
 - 4 planes at uneven spacing (0, 70, 130, 200 mm), beyond the issue's protocol: what a spacing that
   no single rail wavelength aliases gives (docs/volumetric.md, the carriage-space scheme);
+- the 3 planes, and the 4 uneven ones, again with ideal plates (no height, tilt, flatness or re-placement
+  error), a diagnostic: the rig's share of what the carriage schemes leave in z;
 - the median of 3 runs of fit plus compensation of 10^6 targets per scheme, beside the single-plane
   fit plus compensation in the same process, with one BLAS thread (OPENBLAS_NUM_THREADS=1 unless set:
   on the shared machine OpenBLAS's threads slow the small products of the fits about tenfold).
@@ -56,9 +58,11 @@ import numpy as np  # noqa: E402
 
 from pkmcal.compensation import Compensation
 from pkmcal.drivers import open_sim_rig
+from pkmcal.drivers.sim import SimPlaneOperator
 from pkmcal.fitting.identify import identify_geometry, parameter_estimates
 from pkmcal.sim.errors import ErrorField
 from pkmcal.sim.oracle import OracleCompensation
+from pkmcal.sim.plate import PlateTolerances
 from pkmcal.sim.towers import RodPairs, TowerTerms
 from pkmcal.sim.world import SimWorld
 from pkmcal.studies.truth import direct_planes
@@ -219,8 +223,31 @@ def main():
     # ---- the working tool against the laser
     out["tool"] = _tool_ratio(spec, planes3, vgrid)
 
+    # ---- the rig's share of what is left in z: the same protocol with ideal plates
+    out["ideal_plates"] = {"note": "the plates without set-up errors (the grade-0 blocks' own length errors only); "
+                                   "a diagnostic, not the issue's protocol",
+                           **{"planes_" + "_".join(f"{h:g}" for h in hs): _ideal_plates(rig, grid, vgrid, heights, hs)
+                              for hs in ([0, 100, 200], [0, 70, 130, 200])}}
+
     # ---- speed: fit + compensation of 10^6 targets
     _finish_speed(out, planes3, spec, R, t_start)
+
+
+def _ideal_plates(rig, grid, vgrid, heights, plane_heights):
+    # The plate placed without height, tilt, wedge, flatness or re-placement error (the grade-0 blocks' own
+    # length errors only, ISO 3650's +-0.3 um per block of up to 100 mm): how much of the carriage schemes'
+    # excess over the oracle the rig's tolerances make, and how much the machine's own terms.
+    spec = rig.world.spec
+    tol = PlateTolerances(grade="0", wringing=0.0, contact=0.0, temperature=0.0, micrometer=0.0, parallelism=0.0,
+                          flatness=0.0, placement_shift=0.0, placement_rotation=0.0)
+    ideal = SimPlaneOperator(rig.world, tol, rng=np.random.default_rng(spec.seed + 5))
+    planes = direct_planes(rig, plane_setups(plane_heights), grid, cycles=2, operator=ideal)
+    comps = fit_volumetric(planes, spec.nominal, schemes=("carriage", "carriage-ml"), single_plane=False)
+    comps["oracle"] = "oracle"
+    s = summarise(_verify(rig, comps, vgrid, heights, before=False), list(comps), heights)
+    return {k: {"worst_mean_abs_mm": {d: s[k][d]["worst_mean_abs_mm"] for d in "xyz"},
+                "worst_ratio_to_oracle": {d: s[k][d]["worst_ratio_to_oracle"] for d in "xyz"}}
+            for k in ("carriage", "carriage-ml")}
 
 
 def _other_machine(name, spacing, heights):
