@@ -41,8 +41,9 @@ MAX_BACKLASH = 1.0
 TOWERS = ("A", "B", "C")
 
 HOW_TO_MEASURE = ("measure an x-y session with forward and reverse cycles (the paper's 3 forward and 3 reverse: "
-                  "cycles=6, directions='blocks', or any even number of cycles with directions='alternate'), "
-                  "so that every grid point is approached from both sides")
+                  "cycles=6, directions='blocks', or any even number of cycles with directions='alternate'; "
+                  "pkmcal demo without --quick scans 2 cycles, one each way), so that every grid point is "
+                  "approached from both sides")
 """What the refusals say about how to measure the backlash."""
 
 

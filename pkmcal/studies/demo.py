@@ -46,7 +46,8 @@ from pkmcal.workflow.procedures import XYScanSettings, ZScanSettings, discard_xy
 from pkmcal.workspace import CircularGrid
 from pkmcal.workflow.xyprocess import process_xy_session
 
-__all__ = ["PROTOCOLS", "DEFAULT_SCHEMES", "PAPER_TABLE2", "PAPER_TABLE1", "run_demo", "DemoResult", "camera_intrinsics"]
+__all__ = ["PROTOCOLS", "DEFAULT_SCHEMES", "PAPER_TABLE2", "PAPER_TABLE1", "run_demo", "DemoResult", "camera_intrinsics",
+           "XY_SCAN_Z_COMPENSATION"]
 
 PROTOCOLS = {
     # coarse grids, one cycle: CI and a first look
@@ -60,6 +61,8 @@ PROTOCOLS = {
               "xy_spacing": 5.0, "xy_cycles": 6, "xy_verify_spacing": 2.5, "engrave_dpi": 1200},
 }
 DEFAULT_SCHEMES = ("cubic", "bicubic", "bilinear")
+XY_SCAN_Z_COMPENSATION = "xy_scan_z_compensation.json"
+"""The demo's file of the z compensation its x-y scan ran with (for ``pkmcal backlash --compensation``)."""
 
 # The paper's Table II [mm]: (direction, stage) -> (mean abs, max abs) of the digital-indicator (z)
 # and camera-laser (x, y) columns; all three columns, engraving included, are in
@@ -209,6 +212,10 @@ def run_demo(out, *, machine="paper_like", protocol: str = "default", spacing: f
         run_xy_scan(rig, sessions / "xy", xgrid, cycles=p["xy_cycles"], directions=p["directions"],
                     z_compensation=z_for_xy, resume=resume, progress=progress,
                     settings=xy_settings)
+        # The z compensation the x-y scan ran with: the session names it by its hash (metadata.json,
+        # identity.compensation), and pkmcal backlash --compensation needs the file to know the commands.
+        z_for_xy.save(out / XY_SCAN_Z_COMPENSATION)
+        files.append(out / XY_SCAN_Z_COMPENSATION)
         timings["wall_xy_scan_s"] = time.perf_counter() - t
         t = time.perf_counter()
         reprocess = (sessions / "xy" / "images").is_dir()

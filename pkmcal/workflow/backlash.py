@@ -180,13 +180,16 @@ def session_backlash(session_path, *, compensation=None, geometry: DeltaGeometry
     if named is not None and not ignore_compensation:
         if compensation is None:
             raise BacklashError(f"{path}: the scan ran through the compensation {named.get('name')!r} "
-                                f"(metadata.json, identity.compensation): give the same compensation file, "
-                                "compensation=FILE (the commands the machine got decide the carriages' "
-                                "directions), or take the grid points as the commands with ignore_compensation=True")
+                                f"(metadata.json, identity.compensation): give the same compensation file "
+                                "(pkmcal backlash --compensation FILE, compensation= in Python; pkmcal demo writes "
+                                "it as xy_scan_z_compensation.json), because the commands the machine got decide "
+                                "the carriages' directions, or take the grid points as the commands "
+                                "(--ignore-compensation, ignore_compensation=True)")
         if named.get("sha256") and _identity_hash(compensation) != named["sha256"]:
             raise BacklashError(f"{path}: the compensation given is not the one the scan ran with (its sha256 "
                                 f"differs from identity.compensation.sha256 = {named['sha256'][:12]}...); give the "
-                                "compensation file the x-y scan was run with")
+                                f"compensation file the x-y scan was run with ({named.get('name')!r}; pkmcal demo "
+                                "writes it as xy_scan_z_compensation.json)")
     if ignore_compensation:
         compensation = None
     geometry = geometry if geometry is not None else session_geometry(session)

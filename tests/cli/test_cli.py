@@ -138,3 +138,19 @@ def test_demo_engraving_agrees_with_the_camera_laser_verification(quick_demo):
         c_after = cam[(cam["stage"] == "after") & (cam["scheme"] == scheme)]["mean_abs"].iloc[0]
         assert e["before"] > 0.3 and abs(e["before"] - c_before) < 0.25, d
         assert e["after"] < e["before"] / 10 and abs(e["after"] - c_after) < 0.02, d
+
+
+def test_demo_writes_the_z_compensation_its_xy_scan_ran_with(quick_demo):
+    # pkmcal backlash --compensation checks the file against the hash the x-y session recorded
+    # (README, "Backlash"): the demo's file must be that one, read back from disk.
+    import json
+
+    from pkmcal.compensation import Compensation
+    from pkmcal.studies.demo import XY_SCAN_Z_COMPENSATION
+    from pkmcal.workflow.backlash import _identity_hash
+
+    _, out = quick_demo
+    named = json.loads((out / "sessions" / "xy" / "metadata.json").read_text())["identity"]["compensation"]
+    comp = Compensation.load(out / XY_SCAN_Z_COMPENSATION)
+    assert named["name"] == "z:cubic"
+    assert _identity_hash(comp) == named["sha256"]
