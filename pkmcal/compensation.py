@@ -332,14 +332,26 @@ class Compensation:
 
         if not isinstance(d, dict):
             raise err(f"top level must be a JSON object, got {type(d).__name__}")
-        for key in ("format", "version", "region", "fitters"):
+        # What the file is, before what it lacks: another kind of file or version gets a message that says so.
+        for key in ("format", "version"):
             if key not in d:
                 raise err(f"missing field {key!r}", key)
         if d["format"] != FORMAT_NAME:
-            raise err(f"not a pkmcal compensation file (format {d['format']!r}, expected {FORMAT_NAME!r})", "format")
+            hint = (": it is a backlash file (pkmcal backlash); give it with --backlash, and the compensation "
+                    "with --map" if d["format"] == "pkmcal-backlash" else "")
+            raise err(f"not a pkmcal compensation file (format {d['format']!r}, expected {FORMAT_NAME!r}){hint}",
+                      "format")
+        if d["version"] == 2:
+            raise err("is a version 2 (volumetric) compensation, and this reads single-plane (version 1) ones: "
+                      "pkmcal compensate corrects G-code with it at every height, pkmcal firmware export --height H "
+                      "writes one of its planes (pkmcal.volumetric.load_compensation reads both versions)", "version")
         if d["version"] != FORMAT_VERSION:
-            raise err(f"unsupported format version {d['version']!r}; this pkmcal reads version {FORMAT_VERSION}",
+            raise err(f"unsupported format version {d['version']!r}; this pkmcal reads version {FORMAT_VERSION} "
+                      "(single plane) and 2 (volumetric): a newer pkmcal wrote it, or the file was edited",
                       "version")
+        for key in ("region", "fitters"):
+            if key not in d:
+                raise err(f"missing field {key!r}", key)
         reg = d["region"]
         if not isinstance(reg, dict):
             raise err(f"must be an object with 'center' and 'radius', got {type(reg).__name__}", "region")

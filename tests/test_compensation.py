@@ -286,13 +286,30 @@ def test_load_unknown_scheme(tmp_path):
 
 def test_load_wrong_version_or_format(tmp_path):
     d = sample_compensation().to_dict()
-    d["version"] = 2
-    with pytest.raises(CompensationFileError, match="field 'version'.*unsupported format version 2"):
+    d["version"] = 99
+    with pytest.raises(CompensationFileError, match="field 'version'.*unsupported format version 99"):
         Compensation.load(write_json(tmp_path / "c.json", d))
     d["version"] = 1
     d["format"] = "something-else"
     with pytest.raises(CompensationFileError, match="field 'format'.*not a pkmcal compensation file"):
         Compensation.load(write_json(tmp_path / "c.json", d))
+
+
+def test_load_says_what_another_kind_of_file_is(tmp_path):
+    # The kind of file is told before any field it lacks: a volumetric file, a backlash file or a
+    # newer version is named as such, not as a damaged compensation missing its 'region'.
+    vol = {"format": "pkmcal-compensation", "version": 2, "kind": "carriage", "volume": {}, "planes": [],
+           "state": {}}
+    with pytest.raises(CompensationFileError, match="field 'version'.*version 2 \\(volumetric\\).*--height"):
+        Compensation.load(write_json(tmp_path / "v2.json", vol))
+    backlash = {"format": "pkmcal-backlash", "version": 1, "towers": ["A", "B", "C"]}
+    with pytest.raises(CompensationFileError, match="field 'format'.*backlash file.*--backlash"):
+        Compensation.load(write_json(tmp_path / "b.json", backlash))
+    newer = {"format": "pkmcal-compensation", "version": 3}
+    with pytest.raises(CompensationFileError, match="field 'version'.*unsupported format version 3.*newer"):
+        Compensation.load(write_json(tmp_path / "n.json", newer))
+    for p in ("v2.json", "b.json", "n.json"):
+        assert (tmp_path / p).is_file()       # nothing touched on the way
     with pytest.raises(CompensationFileError, match="top level must be a JSON object"):
         Compensation.load(write_json(tmp_path / "c.json", [1, 2, 3]))
 
