@@ -743,10 +743,20 @@ def load_machine_spec(path_or_name) -> MachineSpec:
         text = resources.files("pkmcal.sim").joinpath("presets", f"{s}.toml").read_text(encoding="utf-8")
         return machine_spec_from_dict(tomllib.loads(text), source=f"preset '{s}'")
     path = Path(s)
-    if not path.is_file():
-        raise MachineSpecError(f"machine file '{path}' not found; give a TOML file or one of the presets: "
+    if path.is_dir():
+        raise MachineSpecError(f"machine file '{path}' is a folder; give a machine TOML file or one of the presets: "
                                f"{', '.join(preset_names())}")
-    return machine_spec_from_dict(read_toml(path, MachineSpecError), source=str(path))
+    if not path.is_file():
+        close = difflib.get_close_matches(s, preset_names(), n=1)
+        hint = f"did you mean the preset '{close[0]}'? " if close else ""
+        raise MachineSpecError(f"machine file '{path}' not found; {hint}give a TOML file or one of the presets: "
+                               f"{', '.join(preset_names())}")
+    data = read_toml(path, MachineSpecError)
+    if not data:
+        # An empty file would silently be a perfect machine (every error term zero).
+        raise MachineSpecError(f"{path}: the machine file is empty; start from a preset's file "
+                               f"(pkmcal/sim/presets/, e.g. paper_like.toml) and change what differs")
+    return machine_spec_from_dict(data, source=str(path))
 
 
 def preset_names() -> list[str]:

@@ -240,6 +240,20 @@ def test_binary_file_names_file(tmp_path):
         load_machine_spec(path)
 
 
+def test_empty_machine_file_is_refused_not_a_perfect_machine(tmp_path):
+    path = tmp_path / "empty.toml"
+    path.write_text("# nothing yet\n", encoding="utf-8")
+    with pytest.raises(MachineSpecError, match="empty.toml: the machine file is empty; start from a preset"):
+        load_machine_spec(path)
+
+
+def test_folder_or_misspelt_preset_says_so(tmp_path):
+    with pytest.raises(MachineSpecError, match="is a folder"):
+        load_machine_spec(tmp_path)
+    with pytest.raises(MachineSpecError, match="did you mean the preset 'paper_like'"):
+        load_machine_spec("paper_lik")
+
+
 def test_missing_file_names_it_and_the_presets(tmp_path):
     path = tmp_path / "nowhere.toml"
     with pytest.raises(MachineSpecError) as info:
