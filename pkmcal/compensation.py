@@ -145,6 +145,9 @@ def read_compensation_json(path) -> object:
     (not UTF-8, or not JSON with its line and column); FileNotFoundError if it does not exist."""
     path = Path(path)
     raw = path.read_bytes()
+    if not raw.strip():
+        raise CompensationFileError(path, "the file is empty; give a compensation file that pkmcal wrote "
+                                          "(pkmcal demo, notebook 05 or 09, Compensation.save)")
     try:
         return json.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:

@@ -356,3 +356,10 @@ def test_property_meta_survives_save_load(tmp_path_factory, meta):
     p = tmp_path_factory.mktemp("meta") / "c.json"
     Compensation(region=REGION, meta=meta).save(p)
     assert Compensation.load(p).meta == meta
+
+
+def test_load_empty_file_says_it_is_empty(tmp_path):
+    path = tmp_path / "empty.json"
+    path.write_text("  \n", encoding="utf-8")
+    with pytest.raises(CompensationFileError, match="empty.json: the file is empty"):
+        Compensation.load(path)

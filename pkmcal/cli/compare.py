@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -81,7 +82,7 @@ def _study(args) -> int:
         if executor is not None:
             executor.shutdown()
     n = table["task_id"].nunique() if len(table) else 0
-    print(f"{n} task(s) finished; table in {args.out}/results.csv ({len(table)} rows)")
+    print(f"{n} task(s) finished; table in {Path(args.out) / 'results.csv'} ({len(table)} rows)")
     return 0
 
 

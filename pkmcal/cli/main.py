@@ -98,6 +98,8 @@ def option_message(message: str, options: dict[str, str]) -> str:
     >>> option_message("or allow it with extrapolate=True (pkmcal compensate --extrapolate)",
     ...                {"extrapolate": "--extrapolate"})
     'or allow it with --extrapolate'
+    >>> option_message("or allow it with extrapolate=True (--extrapolate)", {"extrapolate": "--extrapolate"})
+    'or allow it with --extrapolate'
     """
     names = {dest: opt for dest, opt in options.items() if opt.startswith("--")}
     for keyword, dest in LIBRARY_KEYWORDS.items():
@@ -109,7 +111,7 @@ def option_message(message: str, options: dict[str, str]) -> str:
             # A switch (store_true option) is named bare: "extrapolate=True" -> "--extrapolate".
             message = re.sub(rf"(?<![\w.'\"-]){re.escape(keyword)}=True\b", opt, message)
             # ... and the library's own hint for command-line users then says it twice.
-            message = re.sub(rf"{re.escape(opt)} \(pkmcal [\w-]+ {re.escape(opt)}\)", opt, message)
+            message = re.sub(rf"{re.escape(opt)} \((?:pkmcal [\w-]+ )?{re.escape(opt)}\)", opt, message)
             message = re.sub(rf"(?<![\w.'\"-]){re.escape(keyword)}=(?=\S)", f"{opt} ", message)
     return message
 
