@@ -60,19 +60,18 @@ def _load_map(path, xy_only: bool):
 def _compensate(args) -> int:
     # Before anything is read: the output must be neither the job nor the map (by any path).
     check_output(args.output, args.input, args.map, *(p for p in (args.backlash,) if p), what="output")
-    try:
-        comp, label = _load_map(args.map, args.xy_only)
-        take_up = BacklashCompensation(Backlash.load(args.backlash)) if args.backlash else None
-        report = compensate_file(args.input, args.output, comp, map_label=label, tolerance=args.tolerance,
-                                 extrapolate=args.extrapolate, arcs=args.arcs, home_position=args.home,
-                                 bare_g92=args.bare_g92, dialect=args.dialect, backlash=take_up)
-    except (FileNotFoundError, ValueError):
-        raise
-    except OSError as exc:  # reading the job or the map: no permission, a folder given as a file
-        # (errors while writing come as ValueErrors naming the output, from compensate_file)
-        raise ValueError(f"{exc.filename or args.input}: cannot read it: {exc.strerror or exc}; nothing was "
-                         "written") from None
+    # A file that cannot be read (a folder, no permission) reaches main as an OSError, which names the
+    # option that gave it; errors while writing come as ValueErrors naming the output (compensate_file).
+    comp, label = _load_map(args.map, args.xy_only)
+    take_up = BacklashCompensation(Backlash.load(args.backlash)) if args.backlash else None
+    report = compensate_file(args.input, args.output, comp, map_label=label, tolerance=args.tolerance,
+                             extrapolate=args.extrapolate, arcs=args.arcs, home_position=args.home,
+                             bare_g92=args.bare_g92, dialect=args.dialect, backlash=take_up)
     print(report.summary())
+    if report.moves == 0:
+        print(f"warning: {args.input} has no moves (G0/G1/G2/G3), so there was nothing to compensate and "
+              f"{args.output} is a copy with pkmcal's header; check that you gave the job itself, not its "
+              "start script or an empty export", file=sys.stderr)
     if report.uncompensated:
         print(f"warning: {report.uncompensated} move(s) were written unchanged (not compensated) because the "
               f"position was not known yet, the first at line {report.first_uncompensated_line} of "

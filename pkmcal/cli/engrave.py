@@ -180,13 +180,15 @@ def add_parser(sub) -> None:
                    help="workspace circle radius [mm] (default 127.49, the paper's)")
     g.add_argument("--sheet", type=float, nargs=2, default=(297.0, 210.0), metavar=("X_MM", "Y_MM"),
                    help="sheet size along x and y [mm] (default A4 landscape, 297 210)")
-    g.add_argument("--margin", type=float, default=10.0, metavar="MM", help="clear border on the sheet [mm]")
-    g.add_argument("--dialect", choices=("marlin", "reprap", "grbl"), default="marlin")
+    g.add_argument("--margin", type=float, default=10.0, metavar="MM", help="clear border on the sheet [mm] (default 10)")
+    g.add_argument("--dialect", choices=("marlin", "reprap", "grbl"), default="marlin",
+                   help="firmware whose laser commands to write (default marlin)")
     g.add_argument("--power", type=float, help="laser power value written in the laser-on command")
     g.add_argument("--dwell-ms", type=float, default=50.0, help="burn time of a dot [ms] (default 50)")
     g.add_argument("--z", type=float, default=0.0, metavar="MM", help="engraving height [mm] (default 0)")
     g.add_argument("--feed", type=float, default=3000.0, metavar="MM_PER_MIN", help="travel feed (default 3000)")
-    g.add_argument("--mark", choices=("dot", "cross"), default="dot")
+    g.add_argument("--mark", choices=("dot", "cross"), default="dot",
+                   help="what is burnt at each grid point: a dot (default) or a small cross")
     g.add_argument("--extrapolate", action="store_true", help="allow grid points outside the calibrated region")
     g.set_defaults(func=_gcode)
 

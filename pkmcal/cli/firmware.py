@@ -36,17 +36,12 @@ def _load_source(path: str, height: float | None = None, extrapolate: bool = Fal
     (CSV with its .json sidecar)."""
 
     p = Path(path)
-    try:
-        if p.suffix.lower() == ".csv":
-            if height is not None:
-                raise ValueError(f"{p}: --height names a plane of a volumetric (version 2) compensation; this is "
-                                 "a z error map, measured on one plane: drop --height")
-            return ErrorMap.load(p)
-        comp = load_compensation(p)
-    except (FileNotFoundError, ValueError):
-        raise
-    except OSError as exc:  # no permission, a folder given as the map
-        raise ValueError(f"{exc.filename or p}: cannot read it: {exc.strerror or exc}; nothing was written") from None
+    if p.suffix.lower() == ".csv":
+        if height is not None:
+            raise ValueError(f"{p}: --height names a plane of a volumetric (version 2) compensation; this is "
+                             "a z error map, measured on one plane: drop --height")
+        return ErrorMap.load(p)
+    comp = load_compensation(p)   # a folder or an unreadable file: an OSError, named with its option by main
     if isinstance(comp, VolumetricCompensation):
         if height is None:
             raise ValueError(f"{p}: a volumetric compensation ('{comp.kind}', {_heights(comp)}), but a firmware "
@@ -143,13 +138,7 @@ def _export(args) -> int:
 def _import(args) -> int:
     check_output(args.output, args.file, what="error map")
     check_output(_sidecar(args.output), args.file, what="error map's JSON sidecar")
-    try:
-        mesh = read_firmware_mesh(args.file, profile=args.profile, format=args.format)
-    except (FileNotFoundError, ValueError):
-        raise
-    except OSError as exc:  # no permission, a folder given as the map
-        raise ValueError(f"{exc.filename or args.file}: cannot read it: {exc.strerror or exc}; nothing was "
-                         "written") from None
+    mesh = read_firmware_mesh(args.file, profile=args.profile, format=args.format)
     emap = mesh.to_error_map()
     if not emap.usable.any():
         ny, nx = mesh.shape

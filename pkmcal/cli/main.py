@@ -20,6 +20,7 @@ import re
 import sys
 from pathlib import Path
 
+from pkmcal import __version__
 from pkmcal.cli import backlash, board, compare, compensate, demo, engrave, firmware
 from pkmcal.session import SessionError
 
@@ -61,6 +62,7 @@ class CommandParser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     ap = CommandParser(prog="pkmcal", description="Modeless calibration of linear-delta machines.")
+    ap.add_argument("--version", action="version", version=f"pkmcal {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     for command in SUBCOMMANDS:
         command.add_parser(sub)

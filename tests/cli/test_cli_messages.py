@@ -61,8 +61,36 @@ def test_a_missing_positional_input_is_named_as_the_argument(tmp_path, capsys):
 def test_a_folder_given_as_a_file_is_named(tmp_path, capsys, comp_file):
     src = tmp_path / "a.gcode"
     src.write_text("G1 X1 Y1 Z5\n")
-    code, err = run(capsys, ["compensate", src, "-o", tmp_path / "b.gcode", "--map", tmp_path])
-    assert code == 2 and str(tmp_path) in err and "Errno" not in err, err
+    folder = tmp_path / "maps"
+    folder.mkdir()
+    for argv in (["compensate", src, "-o", tmp_path / "b.gcode", "--map", folder],
+                 ["engrave", "gcode", "-o", tmp_path / "jobs", "--map", folder],
+                 ["firmware", "export", "--map", folder, "--format", "rrf", "-o", tmp_path / "h.csv"]):
+        code, err = run(capsys, argv)
+        assert code == 2 and f"--map {folder}: a folder, not a file; give the file inside it" in err, err
+        assert "Errno" not in err, err
+    code, err = run(capsys, ["firmware", "import", folder, "-o", tmp_path / "m.csv"])
+    assert code == 2 and f"{folder} (the file argument): a folder, not a file" in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gcode", "maps"]
+
+
+def test_a_job_without_moves_is_copied_with_a_warning(tmp_path, capsys, comp_file):
+    src = tmp_path / "start.gcode"
+    src.write_text("; start script\nM104 S200\n")
+    out = tmp_path / "out.gcode"
+    code = main(["compensate", str(src), "-o", str(out), "--map", str(comp_file)])
+    err = capsys.readouterr().err
+    assert code == 0 and out.exists()
+    assert f"warning: {src} has no moves" in err, err
+    assert "M104 S200" in out.read_text()
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    from pkmcal import __version__
+    assert capsys.readouterr().out.strip() == f"pkmcal {__version__}"
 
 
 # ---------------------------------------------------------------- options named as typed
