@@ -77,7 +77,8 @@ def _study(args) -> int:
             raise ValueError(f"--workers must be at least 1, got {args.workers}")
         executor = ProcessPoolExecutor(max_workers=args.workers)
     try:
-        table = run_study(study, args.out, executor=executor, resume=args.resume, progress=not args.no_progress)
+        table = run_study(study, args.out, executor=executor, resume=args.resume, progress=not args.no_progress,
+                          force=args.force)
     finally:
         if executor is not None:
             executor.shutdown()
@@ -153,5 +154,7 @@ def add_parser(sub) -> None:
     s.add_argument("--out", required=True, help="results folder")
     s.add_argument("--workers", type=int, help="processes (default 2)")
     s.add_argument("--resume", action="store_true", help="continue the study in --out")
+    s.add_argument("--force", action="store_true",
+                   help="write into --out even if another command (demo, compare) made it, or it is not empty")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")
     s.set_defaults(func=_study)

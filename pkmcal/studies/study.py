@@ -71,6 +71,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from pkmcal.common.atomic import atomic_write
+from pkmcal.common.outputs import claim_output_folder
 from pkmcal.common.tomlfile import read_toml
 from pkmcal.compensation import Compensation
 from pkmcal.drivers.sim import open_sim_rig
@@ -851,7 +852,7 @@ def _write_results(out: Path, rows_by_task: dict, order: dict) -> None:
 
 
 def run_study(study, out_dir, executor: Executor | None = None, *, resume: bool = False,
-              progress: bool = False) -> pd.DataFrame:
+              progress: bool = False, force: bool = False) -> pd.DataFrame:
     """Run every task of a study and collect the rows in ``out_dir/results.csv``.
 
     Each task (one machine sample at one spacing) is a plain-data dict run by
@@ -876,12 +877,15 @@ def run_study(study, out_dir, executor: Executor | None = None, *, resume: bool 
     ----------
     study : Study or path of a study file
     out_dir : path
-        Results folder (created).
+        Results folder (created, and marked as the study's: a folder another command wrote, such
+        as ``pkmcal demo``'s, is refused, see :func:`pkmcal.common.outputs.claim_output_folder`).
     executor : concurrent.futures.Executor, optional
     resume : bool
         Continue a study in ``out_dir``; without it a folder holding results is refused.
     progress : bool
         A progress bar over the tasks.
+    force : bool
+        Write into ``out_dir`` even if another command made it (``pkmcal study --force``).
 
     Returns
     -------
@@ -892,6 +896,8 @@ def run_study(study, out_dir, executor: Executor | None = None, *, resume: bool 
     ------
     FileExistsError
         ``out_dir`` holds results and ``resume`` is False.
+    OutputFolderError
+        ``out_dir`` holds another command's results, or files that no pkmcal study wrote.
     StudyError
         ``out_dir`` holds another study's results.
     RuntimeError
@@ -899,8 +905,8 @@ def run_study(study, out_dir, executor: Executor | None = None, *, resume: bool 
         resumed run retries only the failed ones.
     """
     st = load_study(study)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = claim_output_folder(out_dir, "study", force=force,
+                              legacy=lambda folder: (folder / STUDY_FILE).exists())
     tasks = st.tasks()
     order = {t["task_id"]: i for i, t in enumerate(tasks)}
     fp = st.fingerprint()

@@ -1,6 +1,7 @@
 """Results folders (issue 12, item 3): each command marks its folder and refuses another command's."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,8 @@ from pkmcal.studies.compare import run_compare
 from pkmcal.studies.demo import run_demo
 from pkmcal.workspace import CircularGrid
 
-COMMANDS = ("demo", "compare")
+COMMANDS = ("demo", "compare", "study")
+QUICK_STUDY = Path(__file__).resolve().parents[2] / "examples" / "studies" / "quick.toml"
 
 
 def _bed_map(folder):
@@ -39,6 +41,8 @@ def _made_by(folder, owner):
 def _argv(command, out, extra=()):
     if command == "demo":
         return ["demo", "--quick", "--no-xy", "--no-engraving", "--no-progress", "--out", str(out), *extra]
+    if command == "study":
+        return ["study", str(QUICK_STUDY), "--workers", "1", "--no-progress", "--out", str(out), *extra]
     return ["compare", "--map", str(out.parent / "bed.csv"), "--schemes", "cubic", "--no-progress",
             "--out", str(out), *extra]
 
@@ -163,7 +167,7 @@ def test_run_demo_and_run_compare_refuse_before_any_work(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("seed", ["-1", "-2053"])
-@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("command", ["demo", "compare"])
 def test_a_negative_seed_names_the_option_and_writes_nothing(tmp_path, capsys, command, seed):
     _bed_map(tmp_path)
     out = tmp_path / "out"
@@ -171,3 +175,19 @@ def test_a_negative_seed_names_the_option_and_writes_nothing(tmp_path, capsys, c
     err = capsys.readouterr().err
     assert f"--seed must be a whole number >= 0" in err and f"got {seed}" in err
     assert not out.exists()
+
+
+def test_a_study_folder_of_an_older_pkmcal_is_still_the_studys(tmp_path, capsys):
+    """Unmarked but holding study.json: the study takes it back (and its own checks then decide),
+    and marks it, so that the demo refuses it afterwards."""
+    old = tmp_path / "old_study"
+    old.mkdir()
+    (old / "study.json").write_text('{"fingerprint": "another"}')
+    assert main(_argv("study", old)) == 2
+    err = capsys.readouterr().err
+    assert "already holds a study" in err and "resume" in err, err
+    assert output_command(old) == "study"
+    assert main(_argv("study", old, ["--resume"])) == 2
+    assert "holds the results of another study" in capsys.readouterr().err
+    assert main(_argv("demo", old)) == 2
+    assert "`pkmcal study`" in capsys.readouterr().err
