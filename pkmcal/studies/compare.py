@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from pkmcal.common.atomic import atomic_write
 from pkmcal.common.checks import whole
-from pkmcal.common.outputs import claim_output_folder
+from pkmcal.common.outputs import claim_output_folder, output_command
 from pkmcal.errormap import ErrorMap
 from pkmcal.export.firmware import FirmwareMapError, load_firmware_map
 from pkmcal.export.printer_config import PrinterConfig, read_printer_config
@@ -477,6 +477,23 @@ def _save(fig, stem: Path) -> list[Path]:
     return save_figure(fig, stem)
 
 
+#: What ``run_compare`` writes at the top of its folder, by name pattern (per_map results: ``maps/``).
+OUTPUT_PATTERNS = ("summary.md", "results.csv", "per_map.csv", "scheme_floors.csv", "geometry.csv",
+                   "evaluation.csv", "scheme_bars.*", "learning_curve.*", "residuals_*.*")
+
+
+def _remove_stale(out: Path, files) -> None:
+    """Remove what an earlier compare wrote into ``out`` and this run did not (a residual figure of a
+    map no longer compared, scheme_floors.csv of a run with the floor, geometry.csv of one with --config),
+    so that the folder holds one run's results. Called after this run's files are written: a run that
+    fails leaves the earlier results as they were."""
+    keep = {Path(f).resolve() for f in files}
+    for pattern in OUTPUT_PATTERNS:
+        for f in out.glob(pattern):
+            if f.is_file() and f.resolve() not in keep:
+                f.unlink()
+
+
 def _map_summary(frame: pd.DataFrame, best: pd.DataFrame, evaluation: str, schemes, files, wall: float, *,
                  floor: dict | None = None, per_map: pd.DataFrame | None = None, skipped=(), resumed=(),
                  figures: int = RESIDUAL_FIGURES, scheme_floors: pd.DataFrame | None = None) -> str:
@@ -752,6 +769,7 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
     if seed is not None:
         seed = whole(seed, "--seed", minimum=0, hint="the noise or k-fold seed")
     t0 = time.perf_counter()
+    earlier = output_command(out) == "compare"   # an earlier compare's files may be here
     out = claim_output_folder(out, "compare", force=force)
     files: list[Path] = []
     if maps is not None:
@@ -806,6 +824,8 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
             text += "\n" + geometry_markdown(reports)
         atomic_write(out / "summary.md", text)
         files.append(out / "summary.md")
+        if earlier:
+            _remove_stale(out, files)
         return CompareResult(out=out, table=frame, best=best, files=files, geometry=reports, floor=nf,
                              per_map=per_map, skipped=skipped, resumed=resumed, scheme_floors=own)
 
@@ -836,4 +856,6 @@ def run_compare(out, *, maps=None, machine=None, schemes=None, spacing: float | 
     text = _machine_summary(res, best, files, time.perf_counter() - t0)
     atomic_write(out / "summary.md", text)
     files.append(out / "summary.md")
+    if earlier:
+        _remove_stale(out, files)
     return CompareResult(out=out, table=curve, best=best, files=files, evaluation=res["evaluation"])

@@ -191,3 +191,21 @@ def test_a_study_folder_of_an_older_pkmcal_is_still_the_studys(tmp_path, capsys)
     assert "holds the results of another study" in capsys.readouterr().err
     assert main(_argv("demo", old)) == 2
     assert "`pkmcal study`" in capsys.readouterr().err
+
+
+def test_compare_again_into_its_folder_leaves_one_runs_results(tmp_path, capsys):
+    """A second compare into the same --out removes what the first wrote and it did not (here the
+    residual figures), keeps the user's own files, and a failed run leaves the first run's results."""
+    _bed_map(tmp_path)
+    out = tmp_path / "cmp"
+    assert main(_argv("compare", out, ["--residual-figures", "1"])) == 0
+    figures = sorted(p.name for p in out.glob("residuals_*"))
+    assert figures, sorted(p.name for p in out.iterdir())
+    (out / "notes.txt").write_text("mine\n")
+    assert main(_argv("compare", out, ["--residual-figures", "0"])) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert not [n for n in names if n.startswith("residuals_")], names
+    assert {"summary.md", "results.csv", "per_map.csv", "notes.txt"} <= set(names)
+    summary = (out / "summary.md").read_bytes()
+    assert main(_argv("compare", out, ["--schemes", "no-such-scheme"])) == 2
+    assert sorted(p.name for p in out.iterdir()) == names and (out / "summary.md").read_bytes() == summary
