@@ -22,6 +22,7 @@ from pathlib import Path
 
 from pkmcal import __version__
 from pkmcal.cli import backlash, board, compare, compensate, demo, engrave, firmware
+from pkmcal.common.outputs import MARKER
 from pkmcal.session import SessionError
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS", "CommandParser", "LIBRARY_KEYWORDS", "option_message",
@@ -165,9 +166,34 @@ def _same_path(value, name) -> bool:
         return False
 
 
+def _new_results_folder(args) -> Path | None:
+    """The results folder (``--out``) of a command that makes one, if it does not exist yet."""
+    out = getattr(args, "out", None)
+    if not isinstance(out, str) or args.command not in ("demo", "compare", "study"):
+        return None
+    try:
+        return None if os.path.lexists(out) else Path(out)
+    except (OSError, ValueError):
+        return None
+
+
+def _remove_if_only_marked(folder: Path | None) -> None:
+    """Remove a results folder this run made that holds nothing but its marker (it stopped on a bad
+    input before it wrote anything), so that a refused command leaves no trace."""
+    if folder is None:
+        return
+    try:
+        if folder.is_dir() and sorted(os.listdir(folder)) == [MARKER]:
+            (folder / MARKER).unlink()
+            folder.rmdir()
+    except OSError:
+        pass
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     options = _options(args)
+    new_folder = _new_results_folder(args)
     try:
         return args.func(args)
     except KeyboardInterrupt:
@@ -177,6 +203,7 @@ def main(argv=None) -> int:
         message = file_error_message(exc, args, options)
     except (ValueError, RuntimeError, SessionError) as exc:
         message = str(exc)
+    _remove_if_only_marked(new_folder)
     print(f"pkmcal {args.command}: error: {option_message(message, options)}", file=sys.stderr)
     return 2
 

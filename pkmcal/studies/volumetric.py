@@ -346,6 +346,10 @@ def run_volumetric_demo(out, *, machine="paper_like", heights=(0.0, 100.0, 200.0
     if len(hs) < 2:
         raise ValueError(f"--heights: a volumetric calibration needs two or more planes, got {hs}; e.g. "
                          "--heights 0,100,200")
+    twice = sorted({h for h in hs if hs.count(h) > 1})
+    if twice:
+        raise ValueError(f"--heights: {', '.join(f'{h:g}' for h in twice)} mm given more than once; each plane "
+                         "must be at its own height (e.g. --heights 0,100,200)")
     three_only = [n for n in schemes if n in ("carriage-cv", "carriage-ml")]
     if three_only and len(hs) < 3:
         raise ValueError(f"--schemes: {', '.join(three_only)} {'needs' if len(three_only) == 1 else 'need'} three "

@@ -209,3 +209,23 @@ def test_compare_again_into_its_folder_leaves_one_runs_results(tmp_path, capsys)
     summary = (out / "summary.md").read_bytes()
     assert main(_argv("compare", out, ["--schemes", "no-such-scheme"])) == 2
     assert sorted(p.name for p in out.iterdir()) == names and (out / "summary.md").read_bytes() == summary
+
+
+@pytest.mark.parametrize("argv", [
+    ["demo", "--heights", "0,0", "--no-progress"],
+    ["demo", "--heights", "0,500", "--no-progress"],
+    ["compare", "--map", "no-such-map.csv", "--no-progress"],
+    ["study", "no-such-study.toml", "--no-progress"],
+])
+def test_a_refused_command_leaves_no_folder_behind(tmp_path, capsys, argv):
+    out = tmp_path / "new"
+    assert main([*argv, "--out", str(out)]) == 2
+    assert "error:" in capsys.readouterr().err
+    assert not out.exists(), sorted(p.name for p in out.iterdir())
+
+
+def test_a_refusal_keeps_a_folder_that_was_there(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    assert main(["demo", "--heights", "0,0", "--no-progress", "--out", str(out)]) == 2
+    assert out.is_dir()
