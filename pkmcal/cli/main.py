@@ -1,7 +1,8 @@
 """The ``pkmcal`` command line: one module per subcommand, each with its ``add_parser``.
 
 Errors a user can cause end the command with exit status 2 and one line on stderr,
-``pkmcal <command>: error: <message>``. Two things are done to the library's messages on the
+``pkmcal <command>: error: <message>``, the command named whole as argparse names it
+(``pkmcal firmware import: error: ...``). Two things are done to the library's messages on the
 way, so that they speak of what the user typed:
 
 - a file that cannot be opened (no such file, a folder, no permission) is named with the
@@ -204,7 +205,10 @@ def main(argv=None) -> int:
     except (ValueError, RuntimeError, SessionError) as exc:
         message = str(exc)
     _remove_if_only_marked(new_folder)
-    print(f"pkmcal {args.command}: error: {option_message(message, options)}", file=sys.stderr)
+    # Named as argparse names its own usage errors: the whole command ("pkmcal firmware import").
+    parser = getattr(args, "cli_parser", None)
+    prog = parser.prog if isinstance(parser, CommandParser) else f"pkmcal {args.command}"
+    print(f"{prog}: error: {option_message(message, options)}", file=sys.stderr)
     return 2
 
 

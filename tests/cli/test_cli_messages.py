@@ -71,6 +71,7 @@ def test_a_folder_given_as_a_file_is_named(tmp_path, capsys, comp_file):
         assert "Errno" not in err, err
     code, err = run(capsys, ["firmware", "import", folder, "-o", tmp_path / "m.csv"])
     assert code == 2 and f"{folder} (the file argument): a folder, not a file" in err, err
+    assert err.startswith("pkmcal firmware import: error: "), err     # the whole command, as argparse names it
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gcode", "maps"]
 
 
