@@ -109,6 +109,19 @@ class OutsideRegionError(ValueError):
         self.indices = np.asarray(indices, dtype=np.int64)
 
 
+_OTHER_FILES = {
+    "pkmcal-backlash": "a backlash file (pkmcal backlash); give it with --backlash, and the compensation with --map",
+    "pkmcal.intrinsics/1": "the camera's calibration (camera_intrinsics.json); the compensations are the "
+                           "compensation_*.json files",
+    "pkmcal-session": "a measurement session's metadata.json; fit a compensation from the session first "
+                      "(notebook 05, or pkmcal demo)",
+    "pkmcal-scanner-calibration": "a scanner calibration (pkmcal engrave process --scanner-calibration)",
+    "pkmcal.workflow.review/1": "an image review (notebook 04)",
+    "pkmcal-output": "the mark of a results folder; the compensations are the compensation_*.json files beside it",
+}
+"""The other files pkmcal writes, by their ``format``: what to say when one is given as a compensation."""
+
+
 class CompensationFileError(ValueError):
     """A compensation file cannot be read.
 
@@ -336,14 +349,14 @@ class Compensation:
         if not isinstance(d, dict):
             raise err(f"top level must be a JSON object, got {type(d).__name__}")
         # What the file is, before what it lacks: another kind of file or version gets a message that says so.
+        if "format" in d and d["format"] != FORMAT_NAME:
+            other = _OTHER_FILES.get(d["format"]) if isinstance(d["format"], str) else None
+            hint = f": it is {other}" if other else ""
+            raise err(f"not a pkmcal compensation file (format {d['format']!r}, expected {FORMAT_NAME!r}){hint}",
+                      "format")
         for key in ("format", "version"):
             if key not in d:
                 raise err(f"missing field {key!r}", key)
-        if d["format"] != FORMAT_NAME:
-            hint = (": it is a backlash file (pkmcal backlash); give it with --backlash, and the compensation "
-                    "with --map" if d["format"] == "pkmcal-backlash" else "")
-            raise err(f"not a pkmcal compensation file (format {d['format']!r}, expected {FORMAT_NAME!r}){hint}",
-                      "format")
         if d["version"] == 2:
             raise err("is a version 2 (volumetric) compensation, and this reads single-plane (version 1) ones: "
                       "pkmcal compensate corrects G-code with it at every height, pkmcal firmware export --height H "

@@ -363,3 +363,17 @@ def test_load_empty_file_says_it_is_empty(tmp_path):
     path.write_text("  \n", encoding="utf-8")
     with pytest.raises(CompensationFileError, match="empty.json: the file is empty"):
         Compensation.load(path)
+
+
+DATA = os.path.join(os.path.dirname(__file__), os.pardir, "data")
+
+
+@pytest.mark.parametrize("name, words", [
+    ("camera_intrinsics.json", "the camera's calibration"),
+    (os.path.join("sample_z_session", "metadata.json"), "a measurement session's metadata.json"),
+])
+def test_another_pkmcal_file_given_as_a_compensation_is_named_for_what_it_is(name, words):
+    path = os.path.join(DATA, name)
+    with pytest.raises(CompensationFileError, match="field 'format'") as exc:
+        Compensation.load(path)
+    assert words in str(exc.value) and "missing field" not in str(exc.value)
