@@ -180,7 +180,8 @@ def add_parser(sub) -> None:
                    help="workspace circle radius [mm] (default 127.49, the paper's)")
     g.add_argument("--sheet", type=float, nargs=2, default=(297.0, 210.0), metavar=("X_MM", "Y_MM"),
                    help="sheet size along x and y [mm] (default A4 landscape, 297 210)")
-    g.add_argument("--margin", type=float, default=10.0, metavar="MM", help="clear border on the sheet [mm] (default 10)")
+    g.add_argument("--margin", type=float, default=10.0, metavar="MM",
+                   help="clear border on the sheet [mm] (default 10)")
     g.add_argument("--dialect", choices=("marlin", "reprap", "grbl"), default="marlin",
                    help="firmware whose laser commands to write (default marlin)")
     g.add_argument("--power", type=float, help="laser power value written in the laser-on command")
