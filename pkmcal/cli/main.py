@@ -168,9 +168,10 @@ def _same_path(value, name) -> bool:
 
 
 def _new_results_folder(args) -> Path | None:
-    """The results folder (``--out``) of a command that makes one, if it does not exist yet."""
+    """The folder ``--out`` names, if it does not exist yet (whether the command marks it as a results
+    folder is seen afterwards, by its marker)."""
     out = getattr(args, "out", None)
-    if not isinstance(out, str) or args.command not in ("demo", "compare", "study"):
+    if not isinstance(out, str):
         return None
     try:
         return None if os.path.lexists(out) else Path(out)
